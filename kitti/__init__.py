@@ -1,0 +1,1 @@
+"""KITTI object-detection formats, dataset layout, statistics and the official-rules evaluator."""
