@@ -1,0 +1,148 @@
+"""Network outputs -> detections and pair constraints (paper sections 3.2-3.4, 3.6).
+
+Outputs are looked up by branch NAME, never by position. The exported graph already applies
+each branch's activation and may also provide the heatmap peaks (``peak_scores`` and
+``peak_indices``, from an in-graph 3x3 max-pool + top-K); without them peaks are found here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import geometry
+from .layout import Layout
+from .pairs import match_pairs
+from .targets import decode_orientation
+from .types import Calibration, Detections, PairConstraints
+
+PEAK_SCORES = "peak_scores"
+PEAK_INDICES = "peak_indices"
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    score_threshold: float = 0.3
+    max_detections: int = 50
+    # Scale predicted depth by fx_caller / fx_train when the caller's camera has another focal
+    # length than the training camera (objects of the same size look fx-proportionally big).
+    focal_correction: bool = False
+    training_focal: float = 0.0  # fx of the training camera in *input* pixels; from metadata
+
+
+def find_peaks(heatmap: NDArray[np.float32], k: int) -> tuple[NDArray, NDArray]:
+    """Top-k local maxima (3x3) of a (C, H, W) heatmap: scores and flat indices over C*H*W."""
+    C, H, W = heatmap.shape
+    padded = np.pad(heatmap, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (3, 3), axis=(1, 2))
+    is_peak = heatmap >= windows.max(axis=(-1, -2))
+    scores = np.where(is_peak, heatmap, 0.0).reshape(-1)
+    k = min(k, scores.size)
+    top = np.argpartition(-scores, k - 1)[:k]
+    top = top[np.argsort(-scores[top], kind="stable")]
+    return scores[top], top
+
+
+def _gather(outputs: dict[str, NDArray], name: str, positions: NDArray) -> NDArray[np.float64]:
+    dense = np.asarray(outputs[name])[0]  # (C, H, W)
+    return dense.reshape(dense.shape[0], -1)[:, positions].T.astype(np.float64)
+
+
+def decode(
+    outputs: dict[str, NDArray],
+    layout: Layout,
+    calib: Calibration,
+    input_affine: NDArray[np.float64],
+    image_size: tuple[int, int],
+    config: DecodeConfig = DecodeConfig(),
+) -> tuple[Detections, PairConstraints]:
+    """Decode one image's outputs (batch of 1) into detections in original-image pixels.
+
+    ``calib`` is the caller's camera for the original image, ``input_affine`` maps original
+    pixels to network-input pixels (the letterbox), ``image_size`` is the original (w, h).
+    """
+    H, W, d = layout.output_height, layout.output_width, float(layout.down_ratio)
+    if PEAK_SCORES in outputs and PEAK_INDICES in outputs:
+        scores = np.asarray(outputs[PEAK_SCORES], dtype=np.float64).reshape(-1)
+        flat = np.asarray(outputs[PEAK_INDICES], dtype=np.int64).reshape(-1)
+    else:
+        scores, flat = find_peaks(np.asarray(outputs["heatmap"])[0], layout.max_objects)
+    keep = np.isfinite(scores) & (scores >= config.score_threshold)
+    scores, flat = scores[keep][: config.max_detections], flat[keep][: config.max_detections]
+    cls, pos = flat // (H * W), flat % (H * W)
+    ys, xs = (pos // W).astype(np.float64), (pos % W).astype(np.float64)
+    keypoint = np.stack([xs, ys], axis=1)
+
+    size = _gather(outputs, "box_size", pos)
+    off2d = _gather(outputs, "offset_2d", pos)
+    depth = _gather(outputs, "depth", pos)[:, 0]
+    off3d = _gather(outputs, "offset_3d", pos)
+    dims = _gather(outputs, "dimensions", pos)
+    rot = _gather(outputs, "orientation", pos)
+    sigma_z = _gather(outputs, "sigma_depth", pos)[:, 0]
+    sigma_uv = _gather(outputs, "sigma_offset_3d", pos)[:, 0]
+
+    inverse = np.linalg.inv(input_affine)
+    scale = float(input_affine[0, 0])
+    center_2d_feat = keypoint + off2d
+    c2d = center_2d_feat * d
+    corners = np.concatenate([c2d - 0.5 * size * d, c2d + 0.5 * size * d], axis=1)
+    bbox = np.concatenate(
+        [
+            geometry.apply_affine(inverse, corners[:, :2]),
+            geometry.apply_affine(inverse, corners[:, 2:]),
+        ],
+        axis=1,
+    )
+    width, height = image_size
+    bbox[:, [0, 2]] = np.clip(bbox[:, [0, 2]], 0, width - 1)
+    bbox[:, [1, 3]] = np.clip(bbox[:, [1, 3]], 0, height - 1)
+    center_uv = geometry.apply_affine(inverse, (keypoint + off3d) * d)
+    if config.focal_correction and config.training_focal > 0:
+        depth = depth * (calib.fx * scale) / config.training_focal
+    sigma_uv_px = sigma_uv * d / scale
+
+    values = np.column_stack([bbox, center_uv, depth, dims, rot, sigma_z, sigma_uv_px, scores])
+    finite = np.all(np.isfinite(values), axis=1) & (depth > geometry.NEAR_PLANE)
+    finite &= np.all(dims > 0, axis=1) & (sigma_z > 0) & (sigma_uv_px > 0)
+    sel = np.flatnonzero(finite)
+
+    center = geometry.backproject(calib.P, center_uv[sel, 0], center_uv[sel, 1], depth[sel])
+    alpha = decode_orientation(rot[sel])
+    detections = Detections(
+        cls=cls[sel].astype(np.int64),
+        score=scores[sel],
+        bbox=bbox[sel],
+        dims=dims[sel],
+        location=geometry.center_to_bottom(center, dims[sel, 0]),
+        rotation_y=geometry.alpha_to_rotation_y(alpha, center[:, 0], center[:, 2]),
+        alpha=alpha,
+        center_uv=center_uv[sel],
+        depth=depth[sel],
+        sigma_depth=sigma_z[sel],
+        sigma_uv=sigma_uv_px[sel],
+        sigma_location=np.full((len(sel), 3), np.nan),
+        refined=np.zeros(len(sel), dtype=bool),
+    )
+    return detections, decode_pairs(outputs, layout, center_2d_feat[sel], detections.cls)
+
+
+def decode_pairs(
+    outputs: dict[str, NDArray], layout: Layout, centers_feat: NDArray, classes: NDArray
+) -> PairConstraints:
+    """Inference pairs: the matching rule on predicted 2D centres (feature cells); k~^v and
+    sigma^k read at the rounded midpoint (paper section 3.4: no offset for pair keypoints)."""
+    H, W = layout.output_height, layout.output_width
+    pairs = match_pairs(centers_feat, classes)
+    if len(pairs) == 0:
+        return PairConstraints.empty()
+    mid = np.rint(0.5 * (centers_feat[pairs[:, 0]] + centers_feat[pairs[:, 1]])).astype(np.int64)
+    inside = (mid[:, 0] >= 0) & (mid[:, 0] < W) & (mid[:, 1] >= 0) & (mid[:, 1] < H)
+    pairs, mid = pairs[inside], mid[inside]
+    pos = mid[:, 1] * W + mid[:, 0]
+    distance = _gather(outputs, "pair_distance", pos)
+    sigma = _gather(outputs, "sigma_pair", pos)[:, 0]
+    ok = np.all(np.isfinite(distance), axis=1) & np.isfinite(sigma) & (sigma > 0)
+    return PairConstraints(pairs[ok, 0], pairs[ok, 1], distance[ok], sigma[ok])
