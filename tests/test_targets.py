@@ -130,10 +130,15 @@ def test_horizontal_flip_transforms_every_target_consistently():
     W = LAYOUT.output_width
     np.testing.assert_allclose(tf["heatmap"], t["heatmap"][:, :, ::-1], atol=0.02)
     np.testing.assert_allclose(np.sort(tf["depth"].ravel()), np.sort(t["depth"].ravel()), atol=1e-5)
+
     # Pair keypoints mirror and their k^v targets do not change.
-    kp = lambda tt: {
-        (int(i % W), int(i // W)) for i, m in zip(tt["pair_index"], tt["pair_mask"]) if m
-    }  # noqa: E731
+    def kp(tt):
+        return {
+            (int(i % W), int(i // W))
+            for i, m in zip(tt["pair_index"], tt["pair_mask"], strict=True)
+            if m
+        }
+
     mirrored = {(W - 1 - x, y) for x, y in kp(t)}
     assert len(kp(tf) & mirrored) >= len(kp(t)) - 1  # rounding at .5 may move one cell
     np.testing.assert_allclose(
