@@ -98,13 +98,19 @@ def flip_horizontal(objects: Objects3D, P: NDArray, width: int) -> tuple[Objects
 
 
 def encode(
-    objects: Objects3D, P: NDArray, layout: Layout, with_3d: bool = True
+    objects: Objects3D,
+    P: NDArray,
+    layout: Layout,
+    with_3d: bool = True,
+    ignore_boxes: NDArray | None = None,
 ) -> dict[str, NDArray]:
     """Dense and sparse targets for one frame.
 
     ``objects`` are in input-image pixels (class ids index ``layout.classes``), ``P`` is the
     input image's projection matrix. With ``with_3d=False`` (2D-only augmentation such as
-    random scale/crop, paper section 4.1) the 3D and pair masks are zero.
+    random scale/crop, paper section 4.1) the 3D and pair masks are zero. ``ignore_boxes``
+    (K, 4 input pixels: DontCare regions) become ``heatmap_ignore`` cells where the heatmap
+    loss does not count negatives.
     """
     H, W, d = layout.output_height, layout.output_width, float(layout.down_ratio)
     K = layout.max_objects
@@ -155,6 +161,10 @@ def encode(
             t["rot_bin"][k] = bins[n]
             t["rot_res"][k] = res[n]
     t["heatmap"] = heatmap
+    ignore = np.zeros((H, W), np.float32)
+    for x1, y1, x2, y2 in [] if ignore_boxes is None else np.asarray(ignore_boxes) / d:
+        ignore[max(0, int(y1)) : int(np.ceil(y2)) + 1, max(0, int(x1)) : int(np.ceil(x2)) + 1] = 1.0
+    t["heatmap_ignore"] = ignore
 
     if with_3d and len(keep) >= 2:
         members = keep[ok_3d[keep]]

@@ -27,7 +27,32 @@ def _stats(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("monopair.commands:stats"))
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_stats]
+def _train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train", help="train MonoPairNet on a KITTI-layout directory (needs the train extra)"
+    )
+    p.add_argument("--config", required=True, help="JSON training config (configs/lite.json, ...)")
+    p.add_argument("--data", required=True, help="KITTI-layout root with training/image_2")
+    p.add_argument("--out", required=True, help="run directory: checkpoints, log.csv, config.json")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument(
+        "--max-frames", type=int, default=None, help="use only the first N frames (smoke runs)"
+    )
+    p.add_argument("--variant", choices=("baseline", "sigma", "monopair"), default=None)
+    p.add_argument("--split", default=None, help="ImageSets name or file (default from config)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.set_defaults(handler=_lazy("models.train:run"))
+
+
+def _export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export a checkpoint to ONNX (needs the train extra)")
+    p.add_argument("checkpoint", help="a checkpoint written by monopair train (last.pt)")
+    p.add_argument("out", help="output .onnx path")
+    p.set_defaults(handler=_lazy("models.export:run"))
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_stats, _train, _export]
 
 
 def build_parser() -> argparse.ArgumentParser:

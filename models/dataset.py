@@ -1,0 +1,127 @@
+"""Training samples from any KITTI-layout directory (real images or rendered ones), numpy only.
+
+Frames are letterboxed once to the network input and kept in memory as uint8; each sample
+then gets the paper's augmentation (section 4.1): random horizontal flip for everything, and
+random scale/shift for the 2D branches only (3D and pair targets masked on those samples).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from kitti.dataset import KittiDataset
+from kitti.io import KittiObject
+
+from . import geometry
+from .layout import Layout
+from .preprocess import letterbox_affine, warp_image
+from .targets import encode, flip_horizontal
+from .types import Objects3D
+
+
+def objects_from_labels(
+    rows: Sequence[KittiObject], classes: Sequence[str]
+) -> tuple[Objects3D, NDArray]:
+    """The rows of the layout's classes as Objects3D, plus DontCare boxes (K, 4)."""
+    kept = [r for r in rows if r.type in classes]
+    dontcare = np.array([r.bbox for r in rows if r.is_dontcare], dtype=np.float64).reshape(-1, 4)
+    n = len(kept)
+    objects = Objects3D(
+        cls=np.array([classes.index(r.type) for r in kept], dtype=np.int64),
+        score=np.ones(n),
+        bbox=np.array([r.bbox for r in kept], dtype=np.float64).reshape(n, 4),
+        dims=np.array([r.dims for r in kept], dtype=np.float64).reshape(n, 3),
+        location=np.array([r.location for r in kept], dtype=np.float64).reshape(n, 3),
+        rotation_y=np.array([r.rotation_y for r in kept], dtype=np.float64),
+        alpha=np.array([r.alpha for r in kept], dtype=np.float64),
+    )
+    return objects, dontcare
+
+
+def transform_boxes(boxes: NDArray, affine: NDArray) -> NDArray:
+    """Axis-aligned boxes (K, 4) through a scale+shift affine."""
+    return np.concatenate(
+        [geometry.apply_affine(affine, boxes[:, :2]), geometry.apply_affine(affine, boxes[:, 2:])],
+        axis=1,
+    )
+
+
+@dataclass
+class Frame:
+    image: NDArray[np.uint8]  # (H, W, 3) RGB, letterboxed to the input size
+    objects: Objects3D  # bboxes in input pixels
+    dontcare: NDArray  # (K, 4) input pixels
+    P: NDArray  # input image's projection matrix
+
+
+@dataclass(frozen=True)
+class Augment:
+    flip: float = 0.5  # probability of a horizontal flip
+    scale_shift: float = 0.3  # probability of a 2D-only random scale/shift
+    scale_range: tuple[float, float] = (0.75, 1.25)
+    shift_range: float = 0.1  # fraction of the input size
+
+
+def load_frames(
+    root: str | Path,
+    split: str | None,
+    layout: Layout,
+    limit: int | None = None,
+    progress: bool = True,
+) -> list[Frame]:
+    """Read, letterbox and cache a split's frames (images must exist under image_2)."""
+    ds = KittiDataset(Path(root))
+    frames = ds.frames(split)[:limit] if limit else ds.frames(split)
+    size = (layout.input_width, layout.input_height)
+    out = []
+    for frame in tqdm(frames, desc=f"load {split or 'all'}", unit="frame", disable=not progress):
+        path = ds.image_path(frame)
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise FileNotFoundError(f"cannot read image {path}")
+        A = letterbox_affine((bgr.shape[1], bgr.shape[0]), size)
+        objects, dontcare = objects_from_labels(ds.label(frame), layout.classes)
+        out.append(
+            Frame(
+                image=warp_image(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), A, size),
+                objects=replace(objects, bbox=transform_boxes(objects.bbox, A)),
+                dontcare=transform_boxes(dontcare, A),
+                P=geometry.transform_projection(A, ds.calib(frame).camera.P),
+            )
+        )
+    return out
+
+
+def make_sample(
+    frame: Frame, layout: Layout, rng: np.random.Generator, augment: Augment | None
+) -> dict[str, NDArray]:
+    """One training sample: CHW uint8 image plus all targets."""
+    image, objects, dontcare, P = frame.image, frame.objects, frame.dontcare, frame.P
+    W, H = layout.input_width, layout.input_height
+    with_3d = True
+    if augment is not None:
+        if rng.random() < augment.flip:
+            image = np.ascontiguousarray(image[:, ::-1])
+            objects, P = flip_horizontal(objects, P, W)
+            dontcare = dontcare.copy()
+            dontcare[:, [0, 2]] = W - 1.0 - dontcare[:, [2, 0]]
+        if rng.random() < augment.scale_shift:
+            s = rng.uniform(*augment.scale_range)
+            tx, ty = rng.uniform(-augment.shift_range, augment.shift_range, 2)
+            A = geometry.affine_matrix(s, s, 0.5 * W * (1 - s) + tx * W, 0.5 * H * (1 - s) + ty * H)
+            image = warp_image(image, A, (W, H))
+            boxes = transform_boxes(objects.bbox, A)
+            boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, W - 1)
+            boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, H - 1)
+            objects = replace(objects, bbox=boxes)
+            dontcare, P, with_3d = transform_boxes(dontcare, A), A @ P, False
+    targets = encode(objects, P, layout, with_3d=with_3d, ignore_boxes=dontcare)
+    targets["image"] = np.ascontiguousarray(image.transpose(2, 0, 1))
+    return targets

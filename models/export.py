@@ -1,0 +1,125 @@
+"""``monopair export CKPT OUT.onnx``: the deployable graph.
+
+uint8 RGB NCHW in; normalisation, every branch's activation and the heatmap peak extraction
+(3x3 max-pool + top-K) inside the graph; outputs named after the layout's branches plus
+``peak_scores`` / ``peak_indices``; the layout JSON, its hash and the training facts in the
+ONNX metadata. The export is checked against torch with ONNX Runtime before it is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from monopair import __version__
+
+from .decode import PEAK_INDICES, PEAK_SCORES
+from .layout import Layout
+from .network import MonoPairNet, activate, normalize
+from .train import load_network
+
+METADATA_PREFIX = "monopair."
+
+
+class DeployModel(nn.Module):
+    """MonoPairNet with normalisation, activations and peak extraction folded in."""
+
+    def __init__(self, net: MonoPairNet) -> None:
+        super().__init__()
+        self.net, self.layout = net, net.layout
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = activate(self.net(normalize(image, self.layout)), self.layout)
+        heat = out["heatmap"]
+        peaks = heat * (F.max_pool2d(heat, 3, stride=1, padding=1) == heat).to(heat.dtype)
+        scores, indices = torch.topk(peaks.flatten(1), self.layout.max_objects, dim=1)
+        return (*(out[b.name] for b in self.layout.branches), scores, indices)
+
+
+def output_names(layout: Layout) -> list[str]:
+    return [b.name for b in layout.branches] + [PEAK_SCORES, PEAK_INDICES]
+
+
+def metadata(layout: Layout, state: dict) -> dict[str, str]:
+    data = state.get("data", {})
+    cfg = state.get("train_config", {})
+    return {
+        f"{METADATA_PREFIX}{k}": v
+        for k, v in {
+            "layout": layout.to_json(),
+            "layout_hash": layout.hash,
+            "classes": json.dumps(list(layout.classes)),
+            "input_size": json.dumps([layout.input_height, layout.input_width]),
+            "down_ratio": str(layout.down_ratio),
+            "network": json.dumps(state.get("network", {})),
+            "variant": str(cfg.get("variant", "monopair")),
+            "training_data": json.dumps({k: data.get(k) for k in ("root", "split", "frames")}),
+            "training_focal": str(data.get("training_focal", 0.0)),
+            "epochs": str(state.get("epoch", -1) + 1),
+            "version": __version__,
+        }.items()
+    }
+
+
+def export(
+    checkpoint: str | Path, out: str | Path, opset: int = 17, atol: float = 1e-3
+) -> dict[str, float]:
+    """Export a checkpoint to ONNX; returns the max |ORT - torch| per output."""
+    import onnx
+    import onnxruntime as ort
+
+    net, state = load_network(checkpoint)
+    model = DeployModel(net).eval()
+    layout = net.layout
+    example = torch.randint(
+        0, 255, (1, 3, layout.input_height, layout.input_width), dtype=torch.uint8
+    )
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    names = output_names(layout)
+    torch.onnx.export(
+        model,
+        (example,),
+        str(out),
+        input_names=["image"],
+        output_names=names,
+        opset_version=opset,
+        dynamo=False,
+    )
+    proto = onnx.load(str(out))
+    for key, value in metadata(layout, state).items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    proto.producer_name = "monopair"
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(out))
+
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    got = session.run(names, {"image": example.numpy()})
+    with torch.no_grad():
+        want = [t.numpy() for t in model(example)]
+    errors = {}
+    for name, g, w in zip(names, got, want, strict=True):
+        if name == PEAK_INDICES:
+            continue  # ties may order differently; scores are compared instead
+        errors[name] = float(np.max(np.abs(g.astype(np.float64) - w.astype(np.float64))))
+        scale = max(1.0, float(np.max(np.abs(w))))
+        if errors[name] > atol * scale:
+            out.unlink()
+            raise RuntimeError(
+                f"ONNX Runtime disagrees with torch on {name}: max error {errors[name]:.2e}"
+            )
+    return errors
+
+
+def run(args: argparse.Namespace) -> int:
+    errors = export(args.checkpoint, args.out)
+    worst = max(errors, key=errors.__getitem__)
+    print(f"wrote {args.out}; ORT vs torch max error {errors[worst]:.2e} ({worst})")
+    return 0

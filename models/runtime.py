@@ -1,0 +1,139 @@
+"""ONNX Runtime on CPU (torch-free): load a MonoPair model, check its metadata against the
+code's layout (refusing a mismatch, naming it), and run one image."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from numpy.typing import NDArray
+
+from .layout import Layout, LayoutMismatch, check_compatible
+
+METADATA_PREFIX = "monopair."
+DEFAULT_MODEL = Path(__file__).parent / "weights" / "monopair_lite.onnx"
+
+
+class ModelError(RuntimeError):
+    """The model file is missing, unreadable or not a MonoPair model of this code's layout."""
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    intra_op_threads: int = 0  # 0: ONNX Runtime's default (all cores)
+    inter_op_threads: int = 1
+    allow_spinning: bool = True
+    optimized_model_path: str | None = None  # save the optimised graph here (faster reloads)
+
+
+@dataclass
+class ModelInfo:
+    path: str
+    layout: Layout
+    metadata: dict[str, str]
+    sha256: str = ""
+    outputs: list[str] = field(default_factory=list)
+
+    @property
+    def variant(self) -> str:
+        return self.metadata.get("variant", "monopair")
+
+    @property
+    def training_focal(self) -> float:
+        return float(self.metadata.get("training_focal", "0") or 0)
+
+
+def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.intra_op_num_threads = options.intra_op_threads
+    so.inter_op_num_threads = options.inter_op_threads
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.add_session_config_entry(
+        "session.intra_op.allow_spinning", "1" if options.allow_spinning else "0"
+    )
+    if options.optimized_model_path:
+        so.optimized_model_filepath = options.optimized_model_path
+    return so
+
+
+class OnnxModel:
+    """A loaded, validated MonoPair ONNX model."""
+
+    def __init__(
+        self, path: str | os.PathLike = DEFAULT_MODEL, options: RuntimeOptions = RuntimeOptions()
+    ) -> None:
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"model file not found: {path}")
+        try:
+            self.session = ort.InferenceSession(
+                str(path), _session_options(options), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # ORT raises its own exception types for corrupt files
+            raise ModelError(f"cannot load model {path}: {exc}") from exc
+        raw = self.session.get_modelmeta().custom_metadata_map
+        meta = {
+            k[len(METADATA_PREFIX) :]: v for k, v in raw.items() if k.startswith(METADATA_PREFIX)
+        }
+        if "layout" not in meta:
+            raise ModelError(f"{path} has no monopair layout metadata: not a MonoPair export")
+        layout = Layout.from_json(meta["layout"])
+        expected = Layout(input_height=layout.input_height, input_width=layout.input_width)
+        try:
+            check_compatible(expected, layout)
+        except LayoutMismatch as exc:
+            raise ModelError(f"{path}: {exc}") from exc
+        if meta.get("layout_hash") != layout.hash:
+            raise ModelError(
+                f"{path}: layout hash {meta.get('layout_hash')} does not match its layout ({layout.hash})"
+            )
+        self.outputs = [o.name for o in self.session.get_outputs()]
+        missing = [b.name for b in layout.branches if b.name not in self.outputs]
+        if missing:
+            raise ModelError(f"{path}: outputs missing for branches {missing}")
+        shape = self.session.get_inputs()[0].shape
+        if list(shape[2:]) != [layout.input_height, layout.input_width]:
+            raise ModelError(f"{path}: input shape {shape} does not match the layout's input size")
+        self.input_name = self.session.get_inputs()[0].name
+        self.layout = layout
+        self.info = ModelInfo(str(path), layout, meta, _sha256(path), self.outputs)
+
+    def run(self, batch: NDArray[np.uint8]) -> dict[str, NDArray]:
+        """Run a (1, 3, H, W) uint8 RGB batch; outputs by name."""
+        values = self.session.run(self.outputs, {self.input_name: batch})
+        return dict(zip(self.outputs, values, strict=True))
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def describe(info: ModelInfo) -> dict:
+    """JSON-ready model metadata (for /v1/model)."""
+    return {
+        "path": Path(info.path).name,
+        "sha256": info.sha256,
+        "layout_hash": info.layout.hash,
+        "classes": list(info.layout.classes),
+        "input_size": {"height": info.layout.input_height, "width": info.layout.input_width},
+        "down_ratio": info.layout.down_ratio,
+        "branches": [
+            {"name": b.name, "channels": b.channels, "activation": b.activation}
+            for b in info.layout.branches
+        ],
+        "variant": info.variant,
+        "version": info.metadata.get("version", ""),
+        "network": json.loads(info.metadata.get("network", "{}") or "{}"),
+        "training_data": json.loads(info.metadata.get("training_data", "{}") or "{}"),
+    }

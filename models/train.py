@@ -1,0 +1,216 @@
+"""``monopair train``: Adam training of MonoPairNet on a KITTI-layout directory.
+
+Checkpoints (every epoch, with resume) carry the layout JSON and hash, the network config
+and the training config; the log is CSV. On CPU, bf16 autocast uses the AMX units.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from .dataset import Augment, Frame, load_frames, make_sample
+from .layout import Layout, check_compatible
+from .losses import VARIANTS, monopair_loss
+from .network import MonoPairNet, NetworkConfig, normalize
+
+
+@dataclass
+class TrainConfig:
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    input_size: tuple[int, int] = (192, 640)  # (height, width)
+    split: str = "train"
+    epochs: int = 16
+    batch_size: int = 16
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    lr_drops: tuple[float, ...] = (0.65, 0.85)  # fractions of training, x0.1 each
+    warmup_iters: int = 200
+    variant: str = "monopair"
+    seed: int = 0
+    bf16: bool = True
+    augment: Augment = field(default_factory=Augment)
+    max_frames: int | None = None
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> TrainConfig:
+        raw = json.loads(Path(path).read_text())
+        raw["network"] = NetworkConfig.from_dict(raw.get("network", {}))
+        raw["augment"] = Augment(**raw.get("augment", {}))
+        raw["input_size"] = tuple(raw.get("input_size", (192, 640)))
+        raw["lr_drops"] = tuple(raw.get("lr_drops", ()))
+        return cls(**raw)
+
+    def layout(self) -> Layout:
+        return Layout(input_height=self.input_size[0], input_width=self.input_size[1])
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class SampleDataset(Dataset):
+    def __init__(self, frames: list[Frame], layout: Layout, augment: Augment, seed: int) -> None:
+        self.frames, self.layout, self.augment, self.seed = frames, layout, augment, seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng((self.seed, self.epoch, i))
+        return make_sample(self.frames[i], self.layout, rng, self.augment)
+
+
+def lr_factor(it: int, total: int, cfg: TrainConfig) -> float:
+    warm = min(1.0, (it + 1) / cfg.warmup_iters) if cfg.warmup_iters else 1.0
+    return warm * 0.1 ** sum(it >= d * total for d in cfg.lr_drops)
+
+
+def save_checkpoint(
+    path: Path,
+    net: MonoPairNet,
+    opt: torch.optim.Optimizer,
+    epoch: int,
+    cfg: TrainConfig,
+    data: dict,
+) -> None:
+    layout = net.layout
+    state = {
+        "model": net.state_dict(),
+        "optimizer": opt.state_dict(),
+        "epoch": epoch,
+        "layout": layout.to_json(),
+        "layout_hash": layout.hash,
+        "network": net.cfg.to_dict(),
+        "train_config": cfg.to_dict(),
+        "data": data,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def load_network(checkpoint: str | Path) -> tuple[MonoPairNet, dict]:
+    """A network from a checkpoint, refusing one whose layout differs from the code's."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    layout = Layout.from_json(state["layout"])
+    check_compatible(
+        Layout(input_height=layout.input_height, input_width=layout.input_width), layout
+    )
+    net = MonoPairNet(layout, NetworkConfig.from_dict(state["network"]))
+    net.load_state_dict(state["model"])
+    return net.eval(), state
+
+
+def train(
+    cfg: TrainConfig, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True
+) -> Path:
+    """Train; returns the path of the last checkpoint."""
+    if cfg.variant not in VARIANTS:
+        raise ValueError(f"unknown variant {cfg.variant!r}; choose from {VARIANTS}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.type == "cpu":
+        torch.set_num_threads(max(1, torch.get_num_threads()))
+    layout = cfg.layout()
+    frames = load_frames(data, cfg.split, layout, cfg.max_frames, progress)
+    data_info = {
+        "root": str(data),
+        "split": cfg.split,
+        "frames": len(frames),
+        # fx of the training camera in input pixels: the reference for focal correction
+        "training_focal": float(np.mean([f.P[0, 0] for f in frames])),
+    }
+    dataset = SampleDataset(frames, layout, cfg.augment, cfg.seed)
+    loader = DataLoader(
+        dataset,
+        batch_size=cfg.batch_size,
+        shuffle=True,
+        drop_last=len(dataset) >= cfg.batch_size,
+        num_workers=1,
+        persistent_workers=False,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+    net = MonoPairNet(layout, cfg.network).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start_epoch = 0
+    ckpt_path = out / "last.pt"
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, map_location=device, weights_only=False)
+        check_compatible(layout, Layout.from_json(state["layout"]))
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        start_epoch = state["epoch"] + 1
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    total = cfg.epochs * len(loader)
+    log_path = out / "log.csv"
+    new_log = not (resume and log_path.exists())
+    with open(log_path, "a" if not new_log else "w", newline="") as log_file:
+        writer: csv.DictWriter | None = None
+        for epoch in range(start_epoch, cfg.epochs):
+            dataset.epoch = epoch
+            net.train()
+            bar = tqdm(
+                loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress
+            )
+            tic = time.perf_counter()
+            for step, batch in enumerate(bar):
+                it = epoch * len(loader) + step
+                for group in opt.param_groups:
+                    group["lr"] = cfg.lr * lr_factor(it, total, cfg)
+                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+                    raw = net(normalize(batch["image"], layout))
+                terms = monopair_loss(raw, batch, cfg.variant)
+                opt.zero_grad(set_to_none=True)
+                terms["total"].backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), 35.0)
+                opt.step()
+                row = {"epoch": epoch, "iter": it, "lr": opt.param_groups[0]["lr"]}
+                row |= {k: round(float(v.detach()), 5) for k, v in terms.items()}
+                row["img_per_s"] = round(
+                    cfg.batch_size * (step + 1) / (time.perf_counter() - tic), 2
+                )
+                if writer is None:
+                    writer = csv.DictWriter(log_file, fieldnames=list(row))
+                    if new_log:
+                        writer.writeheader()
+                writer.writerow(row)
+                bar.set_postfix(
+                    {
+                        k: f"{float(v):.3f}"
+                        for k, v in terms.items()
+                        if k in ("total", "heatmap", "depth", "pair")
+                    }
+                )
+            log_file.flush()
+            save_checkpoint(ckpt_path, net, opt, epoch, cfg, data_info)
+    return ckpt_path
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = TrainConfig.from_file(args.config)
+    overrides = {
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "max_frames": args.max_frames,
+        "variant": args.variant,
+        "split": args.split,
+    }
+    for key, value in overrides.items():
+        if value is not None:
+            setattr(cfg, key, value)
+    path = train(cfg, args.data, args.out, resume=args.resume)
+    print(f"checkpoint: {path}")
+    return 0
