@@ -27,6 +27,32 @@ def _stats(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("monopair.commands:stats"))
 
 
+def _synth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("synth", help="render a KITTI-layout data set (real layouts or procedural)")
+    p.add_argument("out", help="output root (gets training/{image_2,label_2,calib}, ImageSets)")
+    p.add_argument("--layouts", default=None, help="KITTI root whose labels + calibs to render")
+    p.add_argument("--frames", type=int, default=200, help="procedural frames (without --layouts)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="rendering processes")
+    p.add_argument("--limit", type=int, default=None, help="render only the first N layouts")
+    p.add_argument("--focal", type=float, default=721.5377, help="procedural focal length (px)")
+    p.add_argument("--image-size", type=_image_size, default=(1242, 375), help="procedural WxH")
+    p.add_argument("--camera-height", type=float, default=1.65, help="procedural, metres")
+    p.add_argument("--val-fraction", type=float, default=0.5, help="procedural val share")
+    p.set_defaults(handler=_lazy("synth.make:main"))
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    w, _, h = text.lower().partition("x")
+    try:
+        size = int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must be WxH, got {text!r}") from None
+    if min(size) < 16:
+        raise argparse.ArgumentTypeError(f"image size too small: {text!r}")
+    return size
+
+
 def _train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train", help="train MonoPairNet on a KITTI-layout directory (needs the train extra)"
@@ -52,7 +78,28 @@ def _export(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("models.export:run"))
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_stats, _train, _export]
+def _detect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("detect", help="3D detection on images or a KITTI-layout directory")
+    p.add_argument("images", nargs="*", help="JPEG/PNG files (all seen by the same camera)")
+    p.add_argument("--calib", help="KITTI calib file for the images")
+    p.add_argument("--P2", help="a KITTI 'P2: ...' line or 12 numbers (or 9 for K)")
+    p.add_argument("--data", help="KITTI-layout root: each frame with its own calib")
+    p.add_argument("--split", default=None, help="with --data: ImageSets name or file")
+    p.add_argument("--out", help="directory for NNNNNN.txt / .json (default: print)")
+    p.add_argument("--format", choices=("kitti", "json"), default="kitti")
+    p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
+    p.add_argument("--score-threshold", type=float, default=0.3)
+    p.add_argument("--no-refine", action="store_true", help="skip the pair-graph refinement")
+    p.add_argument(
+        "--focal-correction", action="store_true", help="scale depth by fx / training fx"
+    )
+    p.add_argument(
+        "--render", default=None, help="also write drawings (3D boxes + bird's-eye view) here"
+    )
+    p.set_defaults(handler=_lazy("monopair.commands:detect"))
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_stats, _synth, _train, _export]
 
 
 def build_parser() -> argparse.ArgumentParser:

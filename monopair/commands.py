@@ -10,3 +10,68 @@ def stats(args: argparse.Namespace) -> int:
 
     print(dataset_stats(args.data, args.split).table())
     return 0
+
+
+def detect(args: argparse.Namespace) -> int:
+    """``monopair detect``: images (or a KITTI-layout directory) -> label files or JSON."""
+    import json
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from kitti.dataset import KittiDataset
+    from kitti.io import parse_camera, read_calib
+
+    from .images import decode_image
+    from .pipeline import Detector, PipelineOptions
+    from .serialize import result_to_dict, result_to_kitti
+
+    detector = Detector(args.model) if args.model else Detector()
+    options = PipelineOptions(
+        score_threshold=args.score_threshold,
+        refine=not args.no_refine,
+        focal_correction=args.focal_correction,
+    )
+    jobs: list[tuple[str, Path, object]] = []
+    if args.data:
+        ds = KittiDataset(Path(args.data))
+        for frame in ds.frames(args.split):
+            jobs.append((frame, ds.image_path(frame), ds.calib_path(frame)))
+    else:
+        if not args.images:
+            raise ValueError("give IMAGES (with --calib or --P2) or --data ROOT")
+        if args.calib:
+            camera = read_calib(args.calib).camera
+        elif args.P2:
+            camera = parse_camera(args.P2, "--P2")
+        else:
+            raise ValueError("images need intrinsics: --calib FILE or --P2 '...'")
+        jobs = [(Path(p).stem, Path(p), camera) for p in args.images]
+    out = Path(args.out) if args.out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    render_dir = Path(args.render) if getattr(args, "render", None) else None
+    for name, image_path, cam in tqdm(jobs, desc="detect", unit="image", disable=out is None):
+        camera = read_calib(cam).camera if isinstance(cam, Path) else cam
+        image = decode_image(Path(image_path).read_bytes())
+        result = detector.detect(image, camera, options)  # type: ignore[arg-type]
+        if args.format == "kitti":
+            text = result_to_kitti(result, detector.classes)
+            suffix = ".txt"
+        else:
+            text = (
+                json.dumps(
+                    result_to_dict(result, detector.classes) | {"timings_ms": result.timings_ms}
+                )
+                + "\n"
+            )
+            suffix = ".json"
+        if out:
+            (out / f"{name}{suffix}").write_text(text)
+        else:
+            print(f"# {name}\n{text}", end="")
+        if render_dir is not None:
+            from viz.draw import save_rendering
+
+            save_rendering(render_dir / f"{name}.png", image, result, camera, detector.classes)  # type: ignore[arg-type]
+    return 0

@@ -1,0 +1,132 @@
+"""The library API: image + camera -> 3D detections, one call, stage by stage.
+
+    detector = Detector()                       # the embedded default model
+    result = detector.detect(image_rgb, calib)  # PipelineOptions(refine=False) to skip Ceres
+
+Stages (timed in ``DetectionResult.timings_ms``): preprocess (letterbox), inference (ONNX
+Runtime), head_decode (peaks, branches, eq. 2, metric uncertainties), pair_solve (Ceres).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kitti.io import KittiObject
+from models.decode import DecodeConfig, decode
+from models.preprocess import letterbox_affine, to_network_input
+from models.runtime import DEFAULT_MODEL, OnnxModel, RuntimeOptions
+from models.types import Calibration, Detections, PairConstraints
+from solver.refine import RefineOptions, RefineSummary, refine
+from solver.uncertainty import location_sigma
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    score_threshold: float = 0.3
+    refine: bool = True
+    max_detections: int = 50
+    # Scale depth by fx_caller / fx_train when the camera's focal length (after the letterbox)
+    # differs from the training camera's: monocular depth is learned as apparent size.
+    focal_correction: bool = False
+
+
+@dataclass
+class DetectionResult:
+    detections: Detections
+    pairs: PairConstraints
+    refine_summary: RefineSummary | None
+    image_size: tuple[int, int]  # (width, height)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class Detector:
+    """A validated ONNX model plus the decode and refinement steps."""
+
+    def __init__(
+        self,
+        model_path: str | Path = DEFAULT_MODEL,
+        runtime: RuntimeOptions = RuntimeOptions(),
+        refine_options: RefineOptions = RefineOptions(),
+    ) -> None:
+        self.model = OnnxModel(model_path, runtime)
+        self.layout = self.model.layout
+        self.refine_options = refine_options
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        return self.layout.classes
+
+    def detect(
+        self,
+        image_rgb: NDArray[np.uint8],
+        calib: Calibration,
+        options: PipelineOptions = PipelineOptions(),
+    ) -> DetectionResult:
+        """Detect 3D objects in an (H, W, 3) uint8 RGB image seen by ``calib``."""
+        timings: dict[str, float] = {}
+        tic = time.perf_counter()
+        height, width = image_rgb.shape[:2]
+        size = (self.layout.input_width, self.layout.input_height)
+        affine = letterbox_affine((width, height), size)
+        batch = to_network_input(image_rgb, affine, size)
+        tic = _lap(timings, "preprocess", tic)
+        outputs = self.model.run(batch)
+        tic = _lap(timings, "inference", tic)
+        config = DecodeConfig(
+            score_threshold=options.score_threshold,
+            max_detections=options.max_detections,
+            focal_correction=options.focal_correction,
+            training_focal=self.model.info.training_focal,
+        )
+        detections, pairs = decode(outputs, self.layout, calib, affine, (width, height), config)
+        detections = with_location_sigma(detections, calib)
+        tic = _lap(timings, "head_decode", tic)
+        summary = None
+        if options.refine and self.model.info.variant == "monopair":
+            detections, summary = refine(detections, pairs, calib, self.refine_options)
+        _lap(timings, "pair_solve", tic)
+        return DetectionResult(detections, pairs, summary, (width, height), timings)
+
+
+def with_location_sigma(detections: Detections, calib: Calibration) -> Detections:
+    """Metric (x, y, z) sigma from sigma_uv and sigma_z through eq. 2 (unrefined objects)."""
+    if len(detections) == 0:
+        return replace(detections, sigma_location=np.zeros((0, 3)))
+    sigma = location_sigma(
+        calib.P,
+        detections.center_uv[:, 0],
+        detections.center_uv[:, 1],
+        detections.depth,
+        detections.sigma_uv,
+        detections.sigma_depth,
+    )
+    return replace(detections, sigma_location=sigma)
+
+
+def _lap(timings: dict[str, float], stage: str, tic: float) -> float:
+    now = time.perf_counter()
+    timings[stage] = (now - tic) * 1000.0
+    return now
+
+
+def to_kitti_objects(detections: Detections, classes: tuple[str, ...]) -> list[KittiObject]:
+    """Detections as KITTI label rows with scores (truncated/occluded unknown: 0 / 0)."""
+    return [
+        KittiObject(
+            type=classes[int(detections.cls[n])],
+            truncated=0.0,
+            occluded=0,
+            alpha=float(detections.alpha[n]),
+            bbox=tuple(float(v) for v in detections.bbox[n]),  # type: ignore[arg-type]
+            dims=tuple(float(v) for v in detections.dims[n]),  # type: ignore[arg-type]
+            location=tuple(float(v) for v in detections.location[n]),  # type: ignore[arg-type]
+            rotation_y=float(detections.rotation_y[n]),
+            score=float(detections.score[n]),
+        )
+        for n in range(len(detections))
+    ]
