@@ -99,7 +99,22 @@ def _detect(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("monopair.commands:detect"))
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_stats, _synth, _train, _export]
+def _eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="KITTI AP (bbox/bev/3d/aos, AP11 + AP40), devkit rules")
+    p.add_argument("--gt", required=True, help="ground-truth label directory (NNNNNN.txt)")
+    p.add_argument("--pred", required=True, help="prediction directory (no file: no detections)")
+    p.add_argument("--split", default=None, help="file of frame ids (default: every gt file)")
+    p.add_argument("--json", default=None, help="also write the AP report (percent) here")
+    p.set_defaults(handler=_lazy("kitti.evaluate:eval_command"))
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _stats,
+    _synth,
+    _train,
+    _export,
+    _eval,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
