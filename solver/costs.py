@@ -1,0 +1,169 @@
+"""Residuals of the pair-graph problem (paper section 3.6) and their analytic Jacobians.
+
+The variables are one vertex s_i = (u_i, v_i, z_i) per paired object: the projected 3D
+centre in image pixels and the centre depth in metres. The 3D centre c_i is eq. 2 with the
+camera's full 3x4 P (``models.geometry.backproject``).
+
+The math lives in pure vectorised functions (``pair_residuals``, ``location_residuals``);
+``PairDistanceCost`` (a Python ``pyceres.CostFunction``) is a thin adapter over the first,
+and ``location_prior`` is Ceres' C++ ``NormalPrior`` (the location term is linear).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyceres
+from numpy.typing import ArrayLike, NDArray
+
+from models.geometry import backproject
+
+from .uncertainty import backproject_jacobian
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def pair_residuals(
+    P: ArrayLike,
+    s_i: ArrayLike,
+    s_j: ArrayLike,
+    distance: ArrayLike,
+    jacobian: bool = True,
+) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+    """Raw pair residuals r = k~^v_ij - k^v_ij (M, 3) and dr/ds_i, dr/ds_j (M, 3, 3).
+
+    k^v_ij = |q|, q = R(gamma_ij) d, d = c_i - c_j (eq. 3-4), gamma_ij = arctan(p_x / p_z) of
+    the midpoint p = (c_i + c_j) / 2, so cos(gamma) = p_z / rho, sin(gamma) = p_x / rho with
+    rho = |(p_x, p_z)|. gamma depends on the variables:
+    dq/dc_i = R + 1/2 (dR/dgamma d) (dgamma/dp)^T, dq/dc_j = -R + 1/2 (...), where
+    dR/dgamma d = (-q_z, 0, q_x) and dgamma/dp = (p_z, 0, -p_x) / rho^2; then
+    dr/ds = -sgn(q) dq/dc dc/ds (d|q|/dq = sgn(q), 0 at the kink q = 0). For p_z < 0 this is
+    gamma + pi, which flips q_x, q_z and so leaves k unchanged.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    si = np.asarray(s_i, dtype=np.float64).reshape(-1, 3)
+    s = np.concatenate([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)])
+    M = si.shape[0]
+    c = backproject(P, s[:, 0], s[:, 1], s[:, 2])  # eq. 2, (2M, 3)
+    d = c[:M] - c[M:]
+    p = 0.5 * (c[:M] + c[M:])
+    rho = np.hypot(p[:, 0], p[:, 2])
+    cos, sin = p[:, 2] / rho, p[:, 0] / rho
+    q = np.stack([cos * d[:, 0] - sin * d[:, 2], d[:, 1], sin * d[:, 0] + cos * d[:, 2]], axis=1)
+    r = np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(q)
+    if not jacobian:
+        return r, None, None
+    R = np.zeros((M, 3, 3))  # eq. 4
+    R[:, 0, 0] = R[:, 2, 2] = cos
+    R[:, 0, 2], R[:, 2, 0], R[:, 1, 1] = -sin, sin, 1.0
+    via_gamma = np.zeros((M, 3, 3))  # 1/2 (dR/dgamma d)(dgamma/dp)^T, rows 0 and 2, cols 0 and 2
+    half_over_rho = 0.5 / rho
+    via_gamma[:, 0, 0::2] = (-q[:, 2] * half_over_rho)[:, None] * np.stack([cos, -sin], axis=1)
+    via_gamma[:, 2, 0::2] = (q[:, 0] * half_over_rho)[:, None] * np.stack([cos, -sin], axis=1)
+    B = backproject_jacobian(P, s[:, 0], s[:, 1], s[:, 2])  # dc/ds, (2M, 3, 3)
+    minus_sgn = -np.sign(q)[:, :, None]
+    J_i = minus_sgn * ((via_gamma + R) @ B[:M])
+    J_j = minus_sgn * ((via_gamma - R) @ B[M:])
+    return r, J_i, J_j
+
+
+def location_residuals(s: ArrayLike, s_observed: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Raw vertex residuals (u~ - u, v~ - v, z~ - z) (V, 3) and their Jacobian -I (V, 3, 3)."""
+    sv = np.asarray(s, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(s_observed, dtype=np.float64).reshape(-1, 3) - sv
+    return r, np.broadcast_to(-np.eye(3), (sv.shape[0], 3, 3))
+
+
+def _scatter_jacobian(
+    n_vertices: int, rows: IntArray, vertex: IntArray, blocks: FloatArray
+) -> FloatArray:
+    """Dense (3 R, 3 V) Jacobian from 3x3 blocks: blocks[k] at residual triple rows[k] and
+    vertex[k]. The (row, vertex) pairs must be distinct (edges join two different vertices)."""
+    n_rows = int(rows.max()) + 1 if rows.size else 0
+    J = np.zeros((n_rows, 3, n_vertices, 3))
+    J[rows, :, vertex] = blocks
+    return J.reshape(n_rows * 3, n_vertices * 3)
+
+
+class PairDistanceCost(pyceres.CostFunction):
+    """Pair residuals sqrt(1/sigma^k_ij) (k~^v_ij - |R(gamma_ij)(c_i - c_j)|), 3 per pair.
+
+    Eq. 3-4 and the paper's pairwise constraint error, weighted by W = 1/sigma^k so that the
+    squared residuals sum to e^T W e. The parameter blocks, concatenated, are the stacked
+    (V, 3) vertices; ``vertices_per_block`` says how many each block holds, and
+    ``edge_i``/``edge_j`` index rows of the stack. So one class serves a residual block per
+    pair (blocks [s_i], [s_j], edge (0, 1)) and one block for all pairs on a single stacked
+    parameter block.
+    """
+
+    def __init__(
+        self,
+        P: ArrayLike,
+        edge_i: ArrayLike,
+        edge_j: ArrayLike,
+        distance: ArrayLike,
+        sigma: ArrayLike,
+        vertices_per_block: Sequence[int],
+    ) -> None:
+        super().__init__()
+        self.P = np.asarray(P, dtype=np.float64)
+        self.edge_i = np.asarray(edge_i, dtype=np.int64).reshape(-1)
+        self.edge_j = np.asarray(edge_j, dtype=np.int64).reshape(-1)
+        self.distance = np.asarray(distance, dtype=np.float64).reshape(-1, 3)
+        self.sqrt_weight = np.repeat(np.sqrt(1.0 / np.asarray(sigma, np.float64).reshape(-1)), 3)
+        self.n_vertices = int(sum(vertices_per_block))
+        self._cols = np.cumsum([0, *(3 * n for n in vertices_per_block)])
+        edges = np.arange(self.edge_i.shape[0])
+        self._rows = np.concatenate([edges, edges])
+        self._vertex = np.concatenate([self.edge_i, self.edge_j])
+        self.set_num_residuals(3 * self.edge_i.shape[0])
+        self.set_parameter_block_sizes([3 * n for n in vertices_per_block])
+
+    def weighted(self, x: FloatArray, jacobian: bool) -> tuple[FloatArray, FloatArray | None]:
+        """Weighted residuals (3M,) and their dense Jacobian (3M, 3V) at stacked vertices x."""
+        r, J_i, J_j = pair_residuals(
+            self.P, x[self.edge_i], x[self.edge_j], self.distance, jacobian
+        )
+        rw = self.sqrt_weight * r.reshape(-1)
+        if J_i is None or J_j is None:
+            return rw, None
+        J = _scatter_jacobian(self.n_vertices, self._rows, self._vertex, np.concatenate([J_i, J_j]))
+        return rw, self.sqrt_weight[:, None] * J
+
+    def Evaluate(  # noqa: N802 (the pyceres override name)
+        self,
+        parameters: list[FloatArray],
+        residuals: FloatArray,
+        jacobians: list[FloatArray | None] | None,
+    ) -> bool:
+        x = parameters[0] if len(parameters) == 1 else np.concatenate(parameters)
+        want = jacobians is not None and any(j is not None for j in jacobians)
+        r, J = self.weighted(x.reshape(-1, 3), want)
+        if not np.all(np.isfinite(r)):
+            return False
+        residuals[:] = r
+        if jacobians is not None and J is not None:
+            for b, out in enumerate(jacobians):
+                if out is not None:
+                    out[:] = J[:, self._cols[b] : self._cols[b + 1]].ravel()
+        return True
+
+
+def location_prior(
+    observed: ArrayLike, sigma_uv: ArrayLike, sigma_z: ArrayLike
+) -> pyceres.CostFunction:
+    """Vertex residuals (s - s~) / sqrt(sigma), 3 per vertex, on one stacked (3V,) block.
+
+    The paper's object location error (u~ - u, v~ - v, z~ - z) with W = 1/sigma^uv on u and v
+    and 1/sigma^z on z (the sign is flipped, which changes neither cost nor optimum). It is
+    linear, so it is Ceres' C++ ``NormalPrior`` with covariance diag(sigma): residual
+    A (x - b), A = chol(diag(1/sigma)) = diag(1/sqrt(sigma)), Jacobian A. Keeping it out of
+    Python saves one callback per evaluation.
+    """
+    mean = np.asarray(observed, dtype=np.float64).reshape(-1)
+    uv = np.asarray(sigma_uv, np.float64).reshape(-1)
+    z = np.asarray(sigma_z, np.float64).reshape(-1)
+    sigma = np.stack([uv, uv, z], axis=1).reshape(-1)
+    return pyceres.factors.NormalPrior(mean, np.diag(sigma))

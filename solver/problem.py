@@ -1,0 +1,269 @@
+"""Building and solving the pair-graph problem of paper section 3.6 with Ceres (pyceres).
+
+``build_graph`` turns detections and pair constraints into a ``PairGraph`` (vertices are the
+paired objects only), ``build_problem`` lays it out as a Ceres problem in one of two
+formulations, ``solve_problem`` runs the solver, and ``posterior_covariance`` gives the
+Laplace covariance of the vertices at the optimum.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+import pyceres
+from numpy.typing import NDArray
+
+from models.types import Detections, PairConstraints
+
+from .costs import PairDistanceCost, location_prior, location_residuals, pair_residuals
+from .uncertainty import propagate_covariance
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+class Formulation(StrEnum):
+    """How residuals and parameters are split into Ceres blocks."""
+
+    # one stacked (3V,) parameter block, one Python cost over all pairs, one C++ prior
+    VECTORISED = "vectorised"
+    # one (3,) block per vertex, one Python cost per pair and one C++ prior per vertex
+    PER_RESIDUAL = "per_residual"
+
+
+@dataclass(frozen=True)
+class PairGraph:
+    """The graph: V vertices (paired detections) and M edges (valid pair constraints)."""
+
+    P: FloatArray  # (3, 4) camera
+    detection_index: IntArray  # (V,) which detection each vertex is
+    observed: FloatArray  # (V, 3) network (u~, v~, z~)
+    sigma_uv: FloatArray  # (V,) px
+    sigma_z: FloatArray  # (V,) m
+    edge_i: IntArray  # (M,) vertex index
+    edge_j: IntArray  # (M,) vertex index
+    distance: FloatArray  # (M, 3) predicted k~^v
+    sigma_k: FloatArray  # (M,) m
+    dropped_pairs: int  # constraints left out (non-finite, sigma <= 0, bad or equal indices)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.detection_index.shape[0])
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.edge_i.shape[0])
+
+
+def valid_pair_mask(pairs: PairConstraints, n_detections: int) -> NDArray[np.bool_]:
+    """Pairs usable as edges: indices in range and distinct, finite distance, finite sigma > 0."""
+    i, j = np.asarray(pairs.i).reshape(-1), np.asarray(pairs.j).reshape(-1)
+    distance = np.asarray(pairs.distance, np.float64).reshape(-1, 3)
+    sigma = np.asarray(pairs.sigma, np.float64).reshape(-1)
+    if not (i.shape[0] == j.shape[0] == distance.shape[0] == sigma.shape[0]):
+        raise ValueError(
+            f"pair arrays disagree: i {i.shape}, j {j.shape}, distance {distance.shape}, "
+            f"sigma {sigma.shape}"
+        )
+    in_range = (i >= 0) & (i < n_detections) & (j >= 0) & (j < n_detections) & (i != j)
+    with np.errstate(invalid="ignore"):
+        return in_range & np.all(np.isfinite(distance), axis=1) & np.isfinite(sigma) & (sigma > 0)
+
+
+def build_graph(detections: Detections, pairs: PairConstraints, P: FloatArray) -> PairGraph:
+    """The pair graph: valid pairs become edges, the detections they join become vertices.
+
+    Vertex observations are (center_uv, depth) with sigma_uv and sigma_depth; nothing is
+    copied by reference, so the problem never writes into the caller's arrays.
+    """
+    keep = valid_pair_mask(pairs, len(detections))
+    i = np.asarray(pairs.i, np.int64).reshape(-1)[keep]
+    j = np.asarray(pairs.j, np.int64).reshape(-1)[keep]
+    index = np.unique(np.concatenate([i, j]))
+    observed = np.concatenate(
+        [
+            np.asarray(detections.center_uv, np.float64).reshape(-1, 2)[index],
+            np.asarray(detections.depth, np.float64).reshape(-1, 1)[index],
+        ],
+        axis=1,
+    )
+    return PairGraph(
+        P=np.array(P, dtype=np.float64),
+        detection_index=index,
+        observed=observed,
+        sigma_uv=np.asarray(detections.sigma_uv, np.float64).reshape(-1)[index],
+        sigma_z=np.asarray(detections.sigma_depth, np.float64).reshape(-1)[index],
+        edge_i=np.searchsorted(index, i).astype(np.int64),
+        edge_j=np.searchsorted(index, j).astype(np.int64),
+        distance=np.asarray(pairs.distance, np.float64).reshape(-1, 3)[keep],
+        sigma_k=np.asarray(pairs.sigma, np.float64).reshape(-1)[keep],
+        dropped_pairs=int((~keep).sum()),
+    )
+
+
+@dataclass
+class GraphProblem:
+    """A Ceres problem, the parameter blocks that hold the vertices (in vertex order) and its
+    residual terms as (cost, indices of the blocks it reads), in the order they were added."""
+
+    problem: pyceres.Problem
+    blocks: list[FloatArray]
+    formulation: Formulation
+    terms: list[tuple[pyceres.CostFunction, list[int]]]
+
+    def vertices(self) -> FloatArray:
+        """The current (V, 3) vertex values (a copy)."""
+        return np.concatenate(self.blocks).reshape(-1, 3)
+
+    def evaluate(self, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Weighted residuals (R,) and dense Jacobian (R, 3V) of all terms at ``vertices``,
+        each term evaluated by Ceres through its CostFunction (the blocks are not changed)."""
+        x = np.asarray(vertices, dtype=np.float64).reshape(-1)
+        size = [b.size for b in self.blocks]
+        start = np.cumsum([0, *size])
+        values = [x[start[b] : start[b + 1]].copy() for b in range(len(self.blocks))]
+        residuals, rows = [], []
+        for cost, block_ids in self.terms:
+            r, jacobians = cost.evaluate(*(values[b] for b in block_ids))
+            J = np.zeros((r.size, x.size))
+            for b, Jb in zip(block_ids, jacobians, strict=True):
+                J[:, start[b] : start[b + 1]] = Jb
+            residuals.append(r.reshape(-1))
+            rows.append(J)
+        return np.concatenate(residuals), np.concatenate(rows)
+
+
+def build_problem(
+    graph: PairGraph,
+    formulation: Formulation = Formulation.VECTORISED,
+    min_depth: float = 0.1,
+) -> GraphProblem:
+    """The Ceres problem of ``graph``, started at the observations, with z >= ``min_depth``.
+
+    An observed depth below ``min_depth`` starts at the bound (the prior still pulls
+    towards the observation).
+    """
+    start = graph.observed.copy()
+    start[:, 2] = np.maximum(start[:, 2], min_depth)
+    formulation = Formulation(formulation)
+    terms: list[tuple[pyceres.CostFunction, list[int]]] = []
+    if formulation is Formulation.VECTORISED:
+        blocks = [start.reshape(-1).copy()]
+        n = graph.n_vertices
+        terms.append((location_prior(graph.observed, graph.sigma_uv, graph.sigma_z), [0]))
+        if graph.n_edges:
+            cost = PairDistanceCost(
+                graph.P, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n]
+            )
+            terms.append((cost, [0]))
+    else:
+        blocks = [row.copy() for row in start]
+        for k in range(graph.n_vertices):
+            terms.append(
+                (location_prior(graph.observed[k], graph.sigma_uv[k], graph.sigma_z[k]), [k])
+            )
+        for e in range(graph.n_edges):
+            a, b = int(graph.edge_i[e]), int(graph.edge_j[e])
+            cost = PairDistanceCost(
+                graph.P, [0], [1], graph.distance[e], graph.sigma_k[e : e + 1], [1, 1]
+            )
+            terms.append((cost, [a, b]))
+    problem = pyceres.Problem()
+    for cost, block_ids in terms:
+        problem.add_residual_block(cost, None, [blocks[b] for b in block_ids])
+    for block in blocks:  # z is every third entry
+        for k in range(2, block.size, 3):
+            problem.set_parameter_lower_bound(block, k, min_depth)
+    return GraphProblem(problem, blocks, formulation, terms)
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """What ``solve_problem`` returns: the vertices at the end and Ceres' report."""
+
+    vertices: FloatArray  # (V, 3)
+    converged: bool
+    solution_usable: bool  # Ceres' own verdict (not FAILURE)
+    iterations: int
+    initial_cost: float  # e^T W e at the start (2x Ceres' 1/2-scaled cost)
+    final_cost: float
+    solve_time_s: float
+    message: str
+
+
+def solver_options(
+    max_iterations: int = 50,
+    function_tolerance: float = 1e-10,
+    gradient_tolerance: float = 1e-12,
+    parameter_tolerance: float = 1e-10,
+    linear_solver: pyceres.LinearSolverType = pyceres.LinearSolverType.DENSE_NORMAL_CHOLESKY,
+) -> pyceres.SolverOptions:
+    """Levenberg-Marquardt, single-threaded and silent."""
+    options = pyceres.SolverOptions()
+    options.linear_solver_type = linear_solver
+    options.max_num_iterations = max_iterations
+    options.function_tolerance = function_tolerance
+    options.gradient_tolerance = gradient_tolerance
+    options.parameter_tolerance = parameter_tolerance
+    options.num_threads = 1
+    options.minimizer_progress_to_stdout = False
+    options.logging_type = pyceres.LoggingType.SILENT
+    return options
+
+
+def solve_problem(problem: GraphProblem, options: pyceres.SolverOptions) -> SolveResult:
+    """Run Ceres on ``problem`` (its blocks are updated in place)."""
+    summary = pyceres.SolverSummary()
+    start = time.perf_counter()
+    pyceres.solve(options, problem.problem, summary)
+    elapsed = time.perf_counter() - start
+    return SolveResult(
+        vertices=problem.vertices(),
+        converged=summary.termination_type == pyceres.TerminationType.CONVERGENCE,
+        solution_usable=bool(summary.IsSolutionUsable()),
+        iterations=int(summary.num_successful_steps + summary.num_unsuccessful_steps),
+        initial_cost=2.0 * float(summary.initial_cost),
+        final_cost=2.0 * float(summary.final_cost),
+        solve_time_s=elapsed,
+        message=str(summary.message),
+    )
+
+
+def raw_jacobian(graph: PairGraph, vertices: FloatArray) -> FloatArray:
+    """Dense Jacobian (3M + 3V, 3V) of the unweighted residuals (pairs first, then vertices)."""
+    V, M = graph.n_vertices, graph.n_edges
+    _, J_i, J_j = pair_residuals(
+        graph.P, vertices[graph.edge_i], vertices[graph.edge_j], graph.distance
+    )
+    _, J_loc = location_residuals(vertices, graph.observed)
+    J = np.zeros((M + V, 3, V, 3))
+    rows = np.arange(M)
+    J[rows, :, graph.edge_i] = J_i  # edges join distinct vertices: no (row, vertex) repeats
+    J[rows, :, graph.edge_j] = J_j
+    J[M + np.arange(V), :, np.arange(V)] = J_loc
+    return J.reshape(3 * (M + V), 3 * V)
+
+
+def posterior_covariance(graph: PairGraph, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Laplace covariance at ``vertices``: (J^T diag(1/sigma^2) J)^-1 of the raw residuals.
+
+    Returns the per-vertex marginals (V, 3, 3) of (u, v, z) and of the 3D centre (x, y, z)
+    (eq. 2 propagated to first order). The priors keep the information matrix positive
+    definite, so the inverse exists for any finite positive sigmas.
+    """
+    J = raw_jacobian(graph, vertices)
+    sigma = np.concatenate(
+        [
+            np.repeat(graph.sigma_k, 3),
+            np.stack([graph.sigma_uv, graph.sigma_uv, graph.sigma_z], axis=1).reshape(-1),
+        ]
+    )
+    information = J.T @ (J / sigma[:, None] ** 2)
+    full = np.linalg.inv(information)
+    V = graph.n_vertices
+    blocks = full.reshape(V, 3, V, 3)[np.arange(V), :, np.arange(V)]  # (V, 3, 3)
+    blocks = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+    return blocks, propagate_covariance(graph.P, vertices, blocks)
