@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import argparse
 import shutil
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing import Pool
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -64,13 +66,14 @@ class LayoutJob:
         return frame
 
 
-def _prepare(out: Path) -> None:
+def prepare_output(out: Path) -> None:
     for sub in ("image_2", "label_2", "calib"):
         (out / "training" / sub).mkdir(parents=True, exist_ok=True)
     (out / "ImageSets").mkdir(parents=True, exist_ok=True)
 
 
-def _run_pool(job, frames: list[str], workers: int, desc: str) -> None:
+def run_pool(job: Callable[[Any], str], frames: Sequence[Any], workers: int, desc: str) -> None:
+    """Run ``job`` on every frame, in a pool of ``workers`` processes, with a progress bar."""
     if workers <= 1:
         for frame in tqdm(frames, desc=desc, unit="frame"):
             job(frame)
@@ -90,12 +93,12 @@ def synth_layouts(root: Path, out: Path, seed: int = 0, workers: int = 2,
     frames = sorted(p.stem for p in label_dir.glob("*.txt"))
     if limit is not None:
         frames = frames[:limit]
-    _prepare(out)
+    prepare_output(out)
     image_sets = root / "ImageSets"
     if image_sets.is_dir():
         for split in sorted(image_sets.glob("*.txt")):
             shutil.copyfile(split, out / "ImageSets" / split.name)
-    _run_pool(LayoutJob(root, out, seed), frames, workers, "synth layouts")
+    run_pool(LayoutJob(root, out, seed), frames, workers, "synth layouts")
     return frames
 
 

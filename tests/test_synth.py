@@ -1,0 +1,185 @@
+"""The synthetic KITTI renderer: exact procedural labels, determinism, real-layout copies."""
+
+import hashlib
+import math
+import time
+
+import numpy as np
+import pytest
+
+from kitti.dataset import KittiDataset
+from kitti.io import read_calib, read_label
+from models.geometry import box_corners, projected_box_2d, rotation_y_to_alpha
+from monopair.cli import main
+from synth.make import render_layout, synth_layouts
+from synth.render import Ground, SceneObject
+from synth.scene import (
+    ProceduralConfig,
+    occlusion_level,
+    procedural_calib,
+    procedural_rng,
+    render_and_label,
+    render_procedural,
+)
+
+CONFIG = ProceduralConfig()
+
+
+@pytest.fixture(scope="module")
+def procedural_set(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "d"
+    assert main(["synth", str(out), "--frames", "12", "--seed", "3", "--workers", "2"]) == 0
+    return KittiDataset(out)
+
+
+def _labelled(frame):
+    return [o for o in frame.labels if not o.is_dontcare]
+
+
+def test_procedural_boxes_are_projections_of_their_3d_boxes(procedural_set):
+    ds = procedural_set
+    checked = 0
+    for frame in ds.frames():
+        P = read_calib(ds.calib_path(frame)).camera.P
+        for o in ds.label(frame):
+            if o.is_dontcare:
+                continue
+            clipped, raw = projected_box_2d(
+                P, box_corners(o.dims, o.location, o.rotation_y), (1242, 375)
+            )
+            np.testing.assert_allclose(o.bbox, clipped[0], atol=0.0051)
+            x1, y1, x2, y2 = raw[0]
+            inside = x1 >= 0 and y1 >= 0 and x2 <= 1241 and y2 <= 374
+            if inside:  # a non-truncated object: its box is the projection itself
+                np.testing.assert_allclose(o.bbox, raw[0], atol=0.0051)
+                assert o.truncated == 0.0
+                checked += 1
+            cx1, cy1, cx2, cy2 = clipped[0]
+            outside = 1 - (cx2 - cx1) * (cy2 - cy1) / ((x2 - x1) * (y2 - y1))
+            assert o.truncated == pytest.approx(outside, abs=0.0051)
+            assert o.alpha == pytest.approx(
+                float(rotation_y_to_alpha(o.rotation_y, o.location[0], o.location[2])), abs=0.0051
+            )
+    assert checked > 40
+
+
+def test_procedural_occlusion_levels_match_rendered_visibility():
+    levels = []
+    for frame in range(4):
+        result = render_procedural(CONFIG, procedural_rng(5, frame))
+        for k, row in enumerate(result.label_of):
+            if row is None or result.labels[row].is_dontcare:
+                continue
+            own = result.own[k]
+            seen = int(np.count_nonzero(result.ids == k + 1))
+            assert seen == result.visible[k] and 0 < seen <= own
+            assert result.labels[row].occluded == occlusion_level(seen / own)
+            levels.append(result.labels[row].occluded)
+    assert 0 in levels and max(levels) >= 2  # the scenes do occlude
+
+
+@pytest.mark.parametrize(
+    ("car_x", "car_label"),
+    [(0.2, ("DontCare", -1)), (2.0, ("Car", 2)), (2.5, ("Car", 1)), (4.5, ("Car", 0))],
+)
+def test_car_behind_a_van_is_occluded_by_how_much_it_is_hidden(car_x, car_label):
+    calib = procedural_calib(CONFIG)
+    ground = Ground(1.65, 0.0, 0.0, -6.0, 6.0, 3.0, 3.5)
+    objects = [
+        SceneObject("Car", (1.5, 1.6, 3.9), (car_x, 1.65, 22.0), -1.57, 1),
+        SceneObject("Van", (2.2, 1.9, 5.0), (0.0, 1.65, 12.0), -1.57, 2),
+    ]
+    result = render_and_label(calib, (1242, 375), objects, ground, np.random.default_rng(0))
+    car, van = result.labels
+    assert (car.type, car.occluded) == car_label
+    assert (van.type, van.occluded) == ("Van", 0) and result.visible[1] == result.own[1]
+
+
+@pytest.mark.parametrize(
+    ("fraction", "level"), [(1.0, 0), (0.8, 0), (0.79, 1), (0.5, 1), (0.49, 2), (0.2, 2), (0.1, 3)]
+)
+def test_occlusion_thresholds(fraction, level):
+    assert occlusion_level(fraction) == level
+
+
+def test_same_seed_gives_identical_bytes_whatever_the_workers(procedural_set, tmp_path):
+    again = tmp_path / "again"
+    assert main(["synth", str(again), "--frames", "12", "--seed", "3", "--workers", "1"]) == 0
+    first = procedural_set.root
+    files = sorted(p.relative_to(first) for p in first.rglob("*") if p.is_file())
+    assert len(files) == 12 * 3 + 3
+    for rel in files:
+        assert (first / rel).read_bytes() == (again / rel).read_bytes(), rel
+    other = tmp_path / "other"
+    assert main(["synth", str(other), "--frames", "2", "--seed", "4", "--workers", "1"]) == 0
+    name = "training/image_2/000000.png"
+    assert (other / name).read_bytes() != (first / name).read_bytes()
+
+
+def test_split_and_calib_are_kitti_like(procedural_set):
+    ds = procedural_set
+    train, val = ds.frames("train"), ds.frames("val")
+    assert sorted(train + val) == ds.frames() and not set(train) & set(val)
+    assert len(val) == 6
+    calib = read_calib(ds.calib_path("000000"))
+    assert list(calib.matrices) == [
+        "P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo"
+    ]  # fmt: skip
+    P2 = calib.matrices["P2"]
+    assert P2[0, 0] == pytest.approx(721.5377) and P2[0, 3] == pytest.approx(44.85728)
+
+
+def test_camera_options_change_the_calib_and_image_size(tmp_path):
+    out = tmp_path / "cam"
+    args = ["synth", str(out), "--frames", "2", "--focal", "500", "--image-size", "640x480"]
+    assert main([*args, "--camera-height", "1.2", "--workers", "1"]) == 0
+    import cv2
+
+    image = cv2.imread(str(out / "training/image_2/000000.png"))
+    assert image.shape == (480, 640, 3)
+    ds = KittiDataset(out)
+    assert ds.calib("000000").camera.fx == pytest.approx(500.0)
+    ys = [o.location[1] for f in ds.frames() for o in ds.label(f) if not o.is_dontcare]
+    assert ys and all(y == pytest.approx(1.2) for y in ys)  # objects stand on the ground
+
+
+# Pixel hashes of real-layout frames at the commit in synth/READY: the default model trains
+# on these renderings, so their appearance must not drift.
+FROZEN = {
+    "000000": "48bcc18848c4eab3ce4184c1aa6ee9d1c97f9239837d1e8187230134c300fb45",
+    "000125": "bf173eb9f8721b04bb9e2146d97a942050639e5bb45619378b0a13ef8a699a11",
+    "000250": "c48a1c5a7822d835ed436d9dc671685308e7731b92677c09c55fc97d76ce22d6",
+}
+
+
+def test_real_layout_appearance_is_frozen(kitti_root):
+    ds = KittiDataset(kitti_root)
+    for frame, digest in FROZEN.items():
+        image = render_layout(ds.label_path(frame), ds.calib_path(frame), frame, seed=0)
+        assert image.shape == (375, 1242, 3)
+        assert hashlib.sha256(image.tobytes()).hexdigest() == digest, frame
+
+
+def test_layouts_keep_labels_calibs_and_split_byte_identical(kitti_root, tmp_path):
+    out = tmp_path / "real"
+    frames = synth_layouts(kitti_root, out, seed=0, workers=1, limit=4)
+    assert frames == ["000000", "000001", "000002", "000003"]
+    for frame in frames:
+        for sub in ("label_2", "calib"):
+            src = kitti_root / "training" / sub / f"{frame}.txt"
+            assert (out / "training" / sub / f"{frame}.txt").read_bytes() == src.read_bytes()
+        assert (out / "training" / "image_2" / f"{frame}.png").stat().st_size > 50_000
+    for split in ("train", "val", "trainval"):
+        src = kitti_root / "ImageSets" / f"{split}.txt"
+        assert (out / "ImageSets" / f"{split}.txt").read_bytes() == src.read_bytes()
+
+
+@pytest.mark.slow
+def test_200_procedural_frames_in_under_a_minute(tmp_path):
+    start = time.perf_counter()
+    assert main(["synth", str(tmp_path / "d"), "--frames", "200", "--seed", "1"]) == 0
+    elapsed = time.perf_counter() - start
+    assert elapsed < 60.0, f"{elapsed:.1f} s"
+    labels = list((tmp_path / "d" / "training" / "label_2").glob("*.txt"))
+    assert len(labels) == 200 and sum(len(read_label(p)) for p in labels) > 200 * 3
+    assert not math.isnan(elapsed)
