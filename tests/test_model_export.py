@@ -1,0 +1,148 @@
+"""Training smoke run -> ONNX export -> validated runtime: the path that makes the default model."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import pytest
+
+from models.layout import Layout
+from models.runtime import ModelError, OnnxModel
+
+pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """Render a few procedural frames, train the smoke config on them, export."""
+    from monopair.cli import main
+
+    root = tmp_path_factory.mktemp("smoke")
+    data, run, model = root / "data", root / "run", root / "smoke.onnx"
+    assert (
+        main(
+            [
+                "synth",
+                str(data),
+                "--frames",
+                "12",
+                "--seed",
+                "3",
+                "--workers",
+                "1",
+                "--val-fraction",
+                "0.25",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                "configs/smoke.json",
+                "--data",
+                str(data),
+                "--out",
+                str(run),
+                "--epochs",
+                "2",
+            ]
+        )
+        == 0
+    )
+    assert main(["export", str(run / "last.pt"), str(model)]) == 0
+    return run, model
+
+
+def test_training_logs_and_checkpoints(smoke_run):
+    run, _ = smoke_run
+    lines = (run / "log.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    for term in ("heatmap", "depth", "offset_3d", "pair", "total"):
+        assert term in header
+    assert len(lines) > 2
+    losses = [float(row.split(",")[header.index("total")]) for row in lines[1:]]
+    assert all(np.isfinite(losses))
+    assert json.loads((run / "config.json").read_text())["variant"] == "monopair"
+
+
+def test_resume_continues_from_the_last_epoch(smoke_run, tmp_path):
+    from monopair.cli import main
+
+    run, _ = smoke_run
+    before = len((run / "log.csv").read_text().splitlines())
+    data = run.parent / "data"
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                "configs/smoke.json",
+                "--data",
+                str(data),
+                "--out",
+                str(run),
+                "--epochs",
+                "3",
+                "--resume",
+            ]
+        )
+        == 0
+    )
+    after = (run / "log.csv").read_text().splitlines()
+    assert len(after) > before
+    assert {row.split(",")[0] for row in after[before:]} == {"2"}  # only epoch index 2 was trained
+
+
+def test_exported_model_carries_layout_and_runs(smoke_run):
+    _, model_path = smoke_run
+    model = OnnxModel(model_path)
+    layout = Layout(input_height=96, input_width=320)
+    assert model.layout == layout and model.info.metadata["layout_hash"] == layout.hash
+    assert model.info.variant == "monopair" and model.info.training_focal > 0
+    out = model.run(np.zeros((1, 3, 96, 320), np.uint8))
+    assert out["heatmap"].shape == (1, 3, 24, 80)
+    assert out["peak_indices"].shape == (1, layout.max_objects)
+    assert np.all((out["heatmap"] >= 0) & (out["heatmap"] <= 1))
+    assert np.all(out["depth"] > 0) and np.all(out["sigma_pair"] > 0)
+
+
+def _rewrite_layout(src, dst, edit):
+    proto = onnx.load(str(src))
+    for prop in proto.metadata_props:
+        if prop.key == "monopair.layout":
+            raw = json.loads(prop.value)
+            edit(raw)
+            prop.value = json.dumps(raw, sort_keys=True, separators=(",", ":"))
+    onnx.save(proto, str(dst))
+
+
+def test_layout_mismatch_is_refused_naming_the_branch(smoke_run, tmp_path):
+    _, model_path = smoke_run
+
+    def shrink_depth(raw):
+        next(b for b in raw["branches"] if b["name"] == "depth")["channels"] = 2
+
+    bad = tmp_path / "bad.onnx"
+    _rewrite_layout(model_path, bad, shrink_depth)
+    with pytest.raises(ModelError, match="branch 'depth'"):
+        OnnxModel(bad)
+
+
+def test_missing_and_corrupt_models_are_refused(tmp_path):
+    with pytest.raises(ModelError, match="not found"):
+        OnnxModel(tmp_path / "nope.onnx")
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x01garbage")
+    with pytest.raises(ModelError, match="cannot load model"):
+        OnnxModel(corrupt)
+
+
+def test_runtime_and_pipeline_never_import_torch():
+    code = "import sys, monopair.pipeline, models.runtime, models.decode, solver.refine; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
