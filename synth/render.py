@@ -132,6 +132,7 @@ class PlacedMesh:
     order: NDArray[np.int64]  # polygon drawing order
     is_decal: NDArray[np.bool_]
     distance: float
+    pixels: list[NDArray[np.int32] | None] | None = None  # filled by polygon_pixels
 
 
 def place(mesh: Mesh, rotation_y: float, location, P: FloatArray, centre: FloatArray,
@@ -171,6 +172,34 @@ def _pixels(P: FloatArray, poly: FloatArray) -> NDArray[np.int32] | None:
     return np.round(uv * (1 << SHIFT)).astype(np.int32)
 
 
+def polygon_pixels(placed: PlacedMesh, P: FloatArray) -> list[NDArray[np.int32] | None]:
+    """Fixed-point pixel polygons of the visible polygons (None: hidden or off-screen).
+
+    All vertices are projected at once; polygons reaching in front of the near plane are
+    clipped one by one. Cached on ``placed``.
+    """
+    if placed.pixels is not None:
+        return placed.pixels
+    hom = placed.verts @ P[:, :3].T + P[:, 3]
+    uv = hom[:, :2] / hom[:, 2:3]
+    fixed = np.round(uv * (1 << SHIFT))
+    finite = np.all(np.abs(uv) < 1e5, axis=1)
+    starts = placed.starts
+    z_min = np.minimum.reduceat(placed.verts[:, 2], starts[:-1])
+    out: list[NDArray[np.int32] | None] = []
+    for k in range(len(starts) - 1):
+        if not placed.visible[k]:
+            out.append(None)
+        elif z_min[k] < NEAR:
+            out.append(_pixels(P, placed.verts[starts[k] : starts[k + 1]]))
+        elif finite[starts[k] : starts[k + 1]].all():
+            out.append(fixed[starts[k] : starts[k + 1]].astype(np.int32))
+        else:
+            out.append(None)
+    placed.pixels = out
+    return out
+
+
 def draw_mesh(
     image: NDArray[np.uint8],
     ids: NDArray[np.uint16] | None,
@@ -179,10 +208,9 @@ def draw_mesh(
     object_id: int = 0,
 ) -> None:
     """Fill the visible polygons in order; faces (not decals) also write ``object_id``."""
+    pixels = polygon_pixels(placed, P)
     for k in placed.order:
-        if not placed.visible[k]:
-            continue
-        pts = _pixels(P, placed.verts[placed.starts[k] : placed.starts[k + 1]])
+        pts = pixels[k]
         if pts is None:
             continue
         colour = tuple(float(c) for c in placed.colours[k])
@@ -195,11 +223,9 @@ def silhouette(placed: PlacedMesh, P: FloatArray, size: tuple[int, int]) -> NDAr
     """The pixels an object covers when drawn alone (its unoccluded, in-image silhouette)."""
     width, height = size
     mask = np.zeros((height, width), dtype=np.uint8)
-    for k in range(len(placed.visible)):
-        if placed.visible[k] and not placed.is_decal[k]:
-            pts = _pixels(P, placed.verts[placed.starts[k] : placed.starts[k + 1]])
-            if pts is not None:
-                cv2.fillConvexPoly(mask, pts, 1, cv2.LINE_8, SHIFT)
+    for k, pts in enumerate(polygon_pixels(placed, P)):
+        if pts is not None and not placed.is_decal[k]:
+            cv2.fillConvexPoly(mask, pts, 1, cv2.LINE_8, SHIFT)
     return mask.astype(bool)
 
 
@@ -313,10 +339,18 @@ def draw_sky_and_ground(
     )
     full = full[: height - top_row]
     alpha = full[..., 3:4]
-    region_px = image[top_row:].astype(np.float32)
-    image[top_row:] = np.clip(full[..., :3] * alpha + region_px * (1 - alpha), 0, 255).astype(
-        np.uint8
+    # rows wholly on the ground need no blending (alpha 1 gives exactly the ground colour)
+    partial = (
+        int(np.argmax(alpha[:, :, 0].min(axis=1) >= 1.0))
+        if (alpha >= 1.0).all(axis=1).any()
+        else len(full)
     )
+    blend = full[:partial]
+    sky_px = image[top_row : top_row + partial].astype(np.float32)
+    image[top_row : top_row + partial] = np.clip(
+        blend[..., :3] * blend[..., 3:4] + sky_px * (1 - blend[..., 3:4]), 0, 255
+    ).astype(np.uint8)
+    image[top_row + partial :] = np.clip(full[partial:, :, :3], 0, 255).astype(np.uint8)
     return haze
 
 

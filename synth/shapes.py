@@ -77,19 +77,34 @@ class Part:
         s runs horizontally and t from bottom (0) to top (1).
         """
         q = self.faces[face]
-        pts = []
-        for s, t in ((s0, t0), (s1, t0), (s1, t1), (s0, t1)):
-            bottom = q[0] + s * (q[1] - q[0])
-            top = q[3] + s * (q[2] - q[3])
-            pts.append(bottom + t * (top - bottom))
-        self.decals.append(Decal(face, np.array(pts), tuple(colour), emissive))
+        s = np.array([[s0], [s1], [s1], [s0]])
+        t = np.array([[t0], [t0], [t1], [t1]])
+        bottom = q[0] + s * (q[1] - q[0])
+        top = q[3] + s * (q[2] - q[3])
+        pts = bottom + t * (top - bottom)
+        self.decals.append(Decal(face, pts, tuple(colour), emissive))
 
 
 def _make_part(faces: list[FloatArray], colour) -> Part:
     centre = np.mean(np.concatenate(faces, axis=0), axis=0)
-    # Newell's method: robust for any planar polygon, degenerate edges included
+    # Newell's method: robust for any planar polygon, degenerate edges included. Quads are
+    # done together; other polygons one by one (same arithmetic, same order of additions).
     normals = np.zeros((len(faces), 3))
+    quads = [k for k, f in enumerate(faces) if len(f) == 4]
+    if quads:
+        q = np.stack([faces[k] for k in quads])
+        nxt = np.roll(q, -1, axis=1)
+        normals[quads] = np.stack(
+            [
+                np.sum((q[..., 1] - nxt[..., 1]) * (q[..., 2] + nxt[..., 2]), axis=1),
+                np.sum((q[..., 2] - nxt[..., 2]) * (q[..., 0] + nxt[..., 0]), axis=1),
+                np.sum((q[..., 0] - nxt[..., 0]) * (q[..., 1] + nxt[..., 1]), axis=1),
+            ],
+            axis=1,
+        )
     for k, f in enumerate(faces):
+        if len(f) == 4:
+            continue
         nxt = np.roll(f, -1, axis=0)
         normals[k] = [
             np.sum((f[:, 1] - nxt[:, 1]) * (f[:, 2] + nxt[:, 2])),
@@ -97,7 +112,12 @@ def _make_part(faces: list[FloatArray], colour) -> Part:
             np.sum((f[:, 0] - nxt[:, 0]) * (f[:, 1] + nxt[:, 1])),
         ]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    centroids = np.array([f.mean(axis=0) for f in faces])
+    centroids = np.zeros((len(faces), 3))
+    if quads:
+        centroids[quads] = q.mean(axis=1)
+    for k, face in enumerate(faces):
+        if len(face) != 4:
+            centroids[k] = face.mean(axis=0)
     outward = np.einsum("ij,ij->i", normals, centroids - centre) >= 0
     normals[~outward] *= -1.0
     return Part(faces, normals, (float(colour[0]), float(colour[1]), float(colour[2])))
