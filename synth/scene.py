@@ -156,7 +156,7 @@ def _sample_dims(kind: str, rng: np.random.Generator) -> tuple[float, float, flo
 def _vehicle_kind(rng: np.random.Generator, parked: bool) -> str:
     r = rng.random()
     if parked:
-        return "Car" if r < 0.88 else ("Van" if r < 0.97 else "Misc")
+        return "Car" if r < 0.92 else ("Van" if r < 0.98 else "Misc")
     if r < 0.8:
         return "Car"
     if r < 0.9:
@@ -211,11 +211,11 @@ def sample_street(
 
     # parked rows along the kerbs, nose along the street (mostly with the traffic)
     for side, kerb in ((-1.0, left), (1.0, right)):
-        if rng.random() > 0.5:
+        if rng.random() > 0.4:
             continue
         perpendicular = rng.random() < 0.12
         z = rng.uniform(2.0, 12.0)
-        row_end = rng.uniform(25, 65)
+        row_end = rng.uniform(20, 55)
         while z < row_end:
             kind = _vehicle_kind(rng, parked=True)
             dims = _sample_dims(kind, rng)
@@ -246,13 +246,13 @@ def sample_street(
             street.add(kind, dims, lane_x + rng.normal(0, 0.25), z, ry)
 
     # pedestrians on the sidewalks, some in groups, a few crossing
-    for _ in range(int(rng.poisson(1.0))):
+    for _ in range(int(rng.poisson(0.6))):
         side = float(rng.choice([-1.0, 1.0]))
         kerb = left if side < 0 else right
         x0 = kerb + side * rng.uniform(0.4, ground.sidewalk - 0.4)
         z0 = rng.uniform(4.0, 45.0)
         walk = float(rng.choice([-math.pi / 2, math.pi / 2])) + rng.normal(0, 0.3)
-        for _ in range(int(rng.integers(1, 5))):
+        for _ in range(int(rng.choice([1, 1, 1, 2, 2, 3, 4]))):
             kind = "Pedestrian" if rng.random() < 0.97 else "Person_sitting"
             dims = _sample_dims(kind, rng)
             ry = walk + rng.normal(0, 0.2) if rng.random() < 0.8 else rng.uniform(-math.pi, math.pi)
