@@ -9,6 +9,7 @@ import pytest
 
 from kitti.dataset import KittiDataset
 from kitti.io import read_calib, read_label
+from kitti.stats import PairStats
 from models.geometry import box_corners, projected_box_2d, rotation_y_to_alpha
 from monopair.cli import main
 from synth.make import render_layout, synth_layouts
@@ -183,3 +184,14 @@ def test_200_procedural_frames_in_under_a_minute(tmp_path):
     labels = list((tmp_path / "d" / "training" / "label_2").glob("*.txt"))
     assert len(labels) == 200 and sum(len(read_label(p)) for p in labels) > 200 * 3
     assert not math.isnan(elapsed)
+
+
+def test_procedural_scenes_have_kitti_like_pairs_and_occlusion(procedural_set):
+    stats = PairStats()
+    for frame in procedural_set.frames():
+        stats.add_frame(procedural_set.label(frame))
+    cars = stats.objects["Car"]
+    assert cars >= 3 * 12
+    assert stats.paired_objects["Car"] >= 0.8 * cars  # KITTI train: 95 %
+    assert 0.3 * cars <= stats.occluded["Car"] <= 0.8 * cars  # KITTI train: 54 %
+    assert stats.objects["Pedestrian"] > 0
