@@ -108,12 +108,34 @@ def _eval(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("kitti.evaluate:eval_command"))
 
 
+def _serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve", help="HTTP inference service (flags override MONOPAIR_* environment settings)"
+    )
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="default 8000")
+    p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
+    p.add_argument("--workers", type=int, default=None, help="detection threads (0: derive)")
+    p.add_argument(
+        "--intra-op-threads", type=int, default=None, help="ORT threads per run (0: derive)"
+    )
+    p.add_argument("--queue-limit", type=int, default=None, help="waiting requests, then 503")
+    p.add_argument("--request-timeout", type=float, default=None, help="deadline, seconds")
+    p.add_argument("--max-upload-bytes", type=int, default=None)
+    p.add_argument("--max-pixels", type=int, default=None)
+    p.add_argument("--stream-queue-frames", type=int, default=None)
+    p.add_argument("--log-level", default=None, choices=("debug", "info", "warning", "error"))
+    p.set_defaults(handler=_lazy("service.server:serve"))
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _stats,
     _synth,
     _train,
     _export,
     _eval,
+    _detect,
+    _serve,
 ]
 
 
