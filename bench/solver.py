@@ -268,7 +268,12 @@ def timing(
                 cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
                 if k < 3:
                     continue
-                for key, value in (("solve", summary.solve_time_s), ("wall", wall), ("cpu", cpu)):
+                for key, value in (
+                    ("solve", summary.solve_time_s),
+                    ("solve_cpu", summary.solve_cpu_s),
+                    ("wall", wall),
+                    ("cpu", cpu),
+                ):
                     samples.setdefault(f"{f.value}_{key}", []).append(value)
                 if f is Formulation.VECTORISED:
                     iterations.append(summary.iterations)
@@ -281,7 +286,7 @@ def timing(
         for key, values in samples.items():
             row[f"{key}_median_ms"] = 1e3 * float(np.median(values))
             row[f"{key}_p99_ms"] = 1e3 * float(np.percentile(values, 99))
-        for key in ("solve", "wall", "cpu"):
+        for key in ("solve", "solve_cpu", "wall", "cpu"):
             row[f"ratio_{key}"] = (
                 row[f"per_residual_{key}_median_ms"] / row[f"vectorised_{key}_median_ms"]
             )
@@ -312,22 +317,24 @@ def _accuracy_table(rows: list[dict[str, float | str]]) -> str:
 def _timing_table(rows: list[dict[str, float | int]]) -> str:
     head = (
         "| objects | pairs | runs | LM iters "
-        "| solve, vectorised: median / p99 | solve, per-residual: median / p99 | ratio "
-        "| refine() CPU, vectorised: median / p99 | refine() CPU, per-residual: median | ratio "
-        "| refine() wall, vectorised: median / p99 |\n"
+        "| Ceres solve CPU, vectorised: median / p99 | per-residual: median / p99 | ratio "
+        "| refine() CPU, vectorised: median / p99 | per-residual: median | ratio "
+        "| wall, vectorised: solve median / refine() median / refine() p99 |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     body = "".join(
         f"| {r['objects']} | {r['pairs']} | {r['runs']} | {r['iterations']:.0f} "
-        f"| {r['vectorised_solve_median_ms']:.2f} / {r['vectorised_solve_p99_ms']:.2f} "
-        f"| {r['per_residual_solve_median_ms']:.2f} / {r['per_residual_solve_p99_ms']:.2f} "
-        f"| {r['ratio_solve']:.1f}x "
+        f"| {r['vectorised_solve_cpu_median_ms']:.2f} / {r['vectorised_solve_cpu_p99_ms']:.2f} "
+        f"| {r['per_residual_solve_cpu_median_ms']:.2f} / {r['per_residual_solve_cpu_p99_ms']:.2f} "
+        f"| {r['ratio_solve_cpu']:.1f}x "
         f"| {r['vectorised_cpu_median_ms']:.2f} / {r['vectorised_cpu_p99_ms']:.2f} "
         f"| {r['per_residual_cpu_median_ms']:.2f} | {r['ratio_cpu']:.1f}x "
-        f"| {r['vectorised_wall_median_ms']:.2f} / {r['vectorised_wall_p99_ms']:.2f} |\n"
+        f"| {r['vectorised_solve_median_ms']:.2f} / {r['vectorised_wall_median_ms']:.2f} "
+        f"/ {r['vectorised_wall_p99_ms']:.2f} |\n"
         for r in rows
     )
-    return head + body + "\n(all times in ms; solve = Ceres alone, wall clock)\n"
+    note = "\n(ms; CPU = this thread's CPU time, which other processes inflate less than wall)\n"
+    return head + body + note
 
 
 def main(argv: Sequence[str] | None = None) -> int:

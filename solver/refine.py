@@ -66,8 +66,9 @@ class RefineSummary:
     vertices: int
     pairs: int
     dropped_pairs: int
-    solve_time_s: float  # Ceres only
-    total_time_s: float  # the whole refine call
+    solve_time_s: float  # Ceres only, wall clock
+    solve_cpu_s: float  # Ceres only, this thread's CPU time
+    total_time_s: float  # the whole refine call, wall clock
     message: str
 
 
@@ -160,6 +161,7 @@ def _summary(
         pairs=graph.n_edges if graph else 0,
         dropped_pairs=graph.dropped_pairs if graph else dropped,
         solve_time_s=result.solve_time_s if result else 0.0,
+        solve_cpu_s=result.solve_cpu_s if result else 0.0,
         total_time_s=time.perf_counter() - start,
         message=message,
     )
