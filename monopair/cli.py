@@ -128,6 +128,53 @@ def _serve(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("service.server:serve"))
 
 
+def _gallery(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "gallery", help="render val frames, refinement off vs on, into docs/gallery.md"
+    )
+    p.add_argument("--data", default=None, help="KITTI-layout root (default: the rendered set)")
+    p.add_argument("--split", default="val", help="ImageSets name or file")
+    p.add_argument("--count", type=int, default=4, help="frames to pick from the split")
+    p.add_argument("--frames", default=None, help="comma-separated frame ids instead")
+    p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
+    p.add_argument("--score-threshold", type=float, default=0.3)
+    p.add_argument("--out", default="docs/img/gallery", help="image directory")
+    p.add_argument("--doc", default="docs/gallery.md", help="markdown file to write")
+    p.add_argument("--max-width", type=int, default=2400, help="px, each side-by-side image")
+    p.add_argument("--jpeg-quality", type=int, default=80)
+    p.set_defaults(handler=_lazy("viz.gallery:main"))
+
+
+def _loadtest(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "loadtest", help="load a running service (loopback only): throughput, latency, 503s"
+    )
+    p.add_argument("url", help="service base URL, e.g. http://127.0.0.1:8000")
+    p.add_argument(
+        "--concurrency", type=_int_list, default=(1, 2, 4, 8, 16), help="default 1,2,4,8,16"
+    )
+    p.add_argument("--requests", type=int, default=200, help="requests per level at most")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds per level at most")
+    p.add_argument("--rate", type=float, default=None, help="open loop: arrivals per second")
+    p.add_argument("--image", default=None, help="JPEG/PNG frame (default: a synthetic one)")
+    p.add_argument("--calib", default=None, help="KITTI calib file of --image")
+    p.add_argument("--timeout", type=float, default=30.0, help="client timeout per request (s)")
+    p.add_argument("--warmup", type=int, default=2, help="unreported requests first")
+    p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback host")
+    p.add_argument("--out", required=True, help="directory for loadtest.json + loadtest.png")
+    p.set_defaults(handler=_lazy("monopair.loadtest:main"))
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers like 1,2,4, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _stats,
     _synth,
@@ -136,6 +183,8 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _eval,
     _detect,
     _serve,
+    _gallery,
+    _loadtest,
 ]
 
 
