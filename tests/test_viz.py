@@ -206,10 +206,15 @@ def test_box_partly_behind_the_camera_is_cut_at_the_near_plane():
     assert distance_to_segments(changed, uv[0][visible[0]]).max() < 3.5
 
 
-def test_box_wholly_behind_the_camera_draws_nothing_on_the_image():
-    result = make_result([0], [[0.0, 1.65, -8.0]], [[1.5, 1.6, 4.0]], [0.0])
-    panel = render_result(blank_image(), result, CALIB, CLASSES)[:HEIGHT, :WIDTH]
-    assert (panel == BACKGROUND).all()
+def test_boxes_behind_the_camera_or_outside_the_view_draw_nothing_not_even_a_label():
+    result = make_result(
+        [0, 0, 1], [[0.0, 1.65, -8.0], [-30.0, 1.65, 10.0], [0.0, -40.0, 20.0]],
+        [[1.5, 1.6, 4.0], [1.5, 1.6, 4.0], [1.7, 0.6, 0.8]], [0.0, 0.0, 0.0],
+    )  # fmt: skip
+    out = render_result(blank_image(), result, CALIB, CLASSES)
+    assert (out[:HEIGHT, :WIDTH] == BACKGROUND).all()
+    layout = render_layout((WIDTH, HEIGHT))
+    assert near(out, *layout.bev_to_canvas(-30.0 + 2.0, 10.0), CLASS_COLORS["Car"])  # BEV: yes
 
 
 def test_nearer_boxes_are_drawn_over_farther_ones_whatever_the_input_order():

@@ -7,6 +7,7 @@ Geometry follows KITTI's rectified camera frame (x right, y down, z forward).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -288,12 +289,16 @@ def _draw_image_boxes(
         _draw_segments(img, cross[:, 0], cross[:, 1], per_cross.tolist(), max(1, thickness - 1))
     height, width = img.shape[:2]
     pts = uv[:, :N_BOX_EDGES].reshape(len(uv), -1, 2)
-    with np.errstate(invalid="ignore"):
-        inside = np.all(np.isfinite(pts), axis=-1)
-        xs = np.where(inside, np.clip(pts[..., 0], 0, width - 1), np.inf).min(axis=1)
-        ys = np.where(inside, np.clip(pts[..., 1], 0, height - 1), np.inf).min(axis=1)
-    top_left = np.stack([xs, ys], axis=1)
-    top_left[~np.isfinite(top_left).all(axis=1)] = np.nan
+    seen = np.all(np.isfinite(pts), axis=-1)
+    u = np.where(seen, pts[..., 0], np.nan)
+    v = np.where(seen, pts[..., 1], np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: boxes not in view
+        x1, x2 = np.nanmin(u, axis=1), np.nanmax(u, axis=1)
+        y1, y2 = np.nanmin(v, axis=1), np.nanmax(v, axis=1)
+        in_view = (x2 >= 0) & (x1 <= width - 1) & (y2 >= 0) & (y1 <= height - 1)
+    top_left = np.stack([np.clip(x1, 0, width - 1), np.clip(y1, 0, height - 1)], axis=1)
+    top_left[~in_view] = np.nan
     return top_left
 
 
