@@ -160,6 +160,9 @@ def _loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--calib", default=None, help="KITTI calib file of --image")
     p.add_argument("--timeout", type=float, default=30.0, help="client timeout per request (s)")
     p.add_argument("--warmup", type=int, default=2, help="unreported requests first")
+    p.add_argument(
+        "--field", action="append", default=None, help="extra form field NAME=VALUE (repeat)"
+    )
     p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback host")
     p.add_argument("--out", required=True, help="directory for loadtest.json + loadtest.png")
     p.set_defaults(handler=_lazy("monopair.loadtest:main"))
