@@ -39,6 +39,7 @@ DEFAULT_OUT = REPO / "docs" / "img" / "gallery"
 DEFAULT_DOC = REPO / "docs" / "gallery.md"
 TITLE_HEIGHT = 28
 MATCH_IOU = 0.5  # 2D IoU for matching a detection to a ground-truth object of its class
+RENDER_REPEATS = 5  # render time: the fastest of this many renderings (the CPUs are shared)
 
 
 def default_data_root() -> Path:
@@ -161,15 +162,17 @@ def render_frame(
     calib = dataset.calib(frame).camera
     truth = [o for o in dataset.label(frame) if not o.is_dontcare]
     results: list[DetectionResult] = []
-    renderings, render_ms = [], []
+    renderings = []
     for refine in (False, True):
         options = PipelineOptions(score_threshold=score_threshold, refine=refine)
         result = detector.detect(image, calib, options)
-        tic = time.perf_counter()
-        drawing = render_result(image, result, calib, detector.classes, truth, RenderOptions())
-        render_ms.append((time.perf_counter() - tic) * 1000.0)
         results.append(result)
-        renderings.append(drawing)
+        renderings.append(render_result(image, result, calib, detector.classes, truth))
+    render_ms = []
+    for _ in range(RENDER_REPEATS):
+        tic = time.perf_counter()
+        render_result(image, results[1], calib, detector.classes, truth, RenderOptions())
+        render_ms.append((time.perf_counter() - tic) * 1000.0)
     off, on = results[0].detections, results[1].detections
     if len(off) != len(on):  # refinement moves objects, it never adds or drops one
         raise RuntimeError(f"{frame}: {len(off)} detections without refinement, {len(on)} with")
@@ -190,7 +193,7 @@ def render_frame(
         depth_error_off=_mean_abs_depth_error(off, truth, det_idx, gt_idx),
         depth_error_on=_mean_abs_depth_error(on, truth, det_idx, gt_idx),
         pair_solve_ms=float(timings.get("pair_solve", float("nan"))),
-        render_ms=float(np.median(render_ms)),
+        render_ms=float(np.min(render_ms)),
     )
 
 
@@ -235,7 +238,8 @@ def gallery_markdown(
     lines += [
         "",
         f"Render time: `viz.draw.render_result` on one {platform.machine()} CPU thread, the",
-        "median of the two renderings of the frame (image panel + BEV, ground truth included).",
+        f"fastest of {RENDER_REPEATS} renderings of the refined result (image panel, BEV, ground",
+        "truth), so that other work on the machine counts as little as possible.",
         "",
     ]
     for e in entries:
@@ -249,7 +253,7 @@ def _sha256(path: Path) -> str:
 
 def main(args: argparse.Namespace) -> int:
     """Handler of ``monopair gallery``."""
-    from models.runtime import DEFAULT_MODEL
+    from models.runtime import DEFAULT_MODEL, RuntimeOptions
     from monopair.pipeline import Detector
 
     data = Path(args.data) if args.data else default_data_root()
@@ -259,7 +263,8 @@ def main(args: argparse.Namespace) -> int:
             f"(give --data or set ${DEFAULT_DATA_ENV})"
         )
     model_path = Path(args.model) if args.model else DEFAULT_MODEL
-    detector = Detector(model_path)
+    # no spinning ORT threads left competing with the timed renderings
+    detector = Detector(model_path, RuntimeOptions(allow_spinning=False))
     dataset = KittiDataset(data)
     frames = (
         [f.strip() for f in args.frames.split(",") if f.strip()]
