@@ -9,6 +9,7 @@ from .draw import (
     render_layout,
     render_result,
     save_rendering,
+    write_image,
 )
 
 __all__ = [
@@ -20,4 +21,5 @@ __all__ = [
     "render_layout",
     "render_result",
     "save_rendering",
+    "write_image",
 ]
