@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict
 
 from kitti.io import format_label_line
@@ -11,6 +12,10 @@ from .pipeline import DetectionResult, to_kitti_objects
 
 def _r(x: float, nd: int = 4) -> float:
     return round(float(x), nd)
+
+
+def _finite_or_none(value: object) -> object:
+    return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
 def result_to_dict(result: DetectionResult, classes: tuple[str, ...]) -> dict:
@@ -51,7 +56,9 @@ def result_to_dict(result: DetectionResult, classes: tuple[str, ...]) -> dict:
         }
         for m in range(len(p))
     ]
-    summary = asdict(result.refine_summary) if result.refine_summary is not None else None
+    summary = None
+    if result.refine_summary is not None:  # costs are NaN when nothing was solved: JSON null
+        summary = {k: _finite_or_none(v) for k, v in asdict(result.refine_summary).items()}
     return {
         "image_size": {"width": result.image_size[0], "height": result.image_size[1]},
         "detections": detections,
