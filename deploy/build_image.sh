@@ -4,6 +4,7 @@
 #
 #   sudo bash deploy/build_image.sh [--model FILE] [--tag NAME] [--port N] [--keep]
 #                                   [--wheelhouse-only] [--rebuild-base] [--no-run]
+#                                   [--skip-build]
 #
 # Steps (each timed; a summary with the image size is printed and written to
 # deploy/build/report.json):
@@ -29,7 +30,7 @@ suite="bookworm"
 mirror="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
 port=18080
 model=""
-keep=0 wheelhouse_only=0 rebuild_base=0 run_checks=1
+keep=0 wheelhouse_only=0 rebuild_base=0 run_checks=1 skip_build=0
 
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -40,6 +41,7 @@ while [ $# -gt 0 ]; do
         --wheelhouse-only) wheelhouse_only=1 ;;
         --rebuild-base) rebuild_base=1 ;;
         --no-run) run_checks=0 ;;
+        --skip-build) skip_build=1 ;;  # only run the checks on an image built before
         -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
         *) echo "unknown option $1" >&2; exit 2 ;;
     esac
@@ -77,62 +79,68 @@ if [ "$wheelhouse_only" = 1 ]; then exit 0; fi
 command -v buildah >/dev/null || { echo "needs buildah (apt-get install -y buildah)" >&2; exit 1; }
 
 # --- 2. base image from Debian packages -----------------------------------------------------
-t=$(now)
-if [ "$rebuild_base" = 1 ] || ! buildah inspect --type image "$base_tag" >/dev/null 2>&1; then
-    command -v debootstrap >/dev/null || { echo "needs debootstrap" >&2; exit 1; }
-    rootfs="$build/rootfs"
-    rm -rf "$rootfs"
-    log "base: debootstrap $suite minbase + python3 python3-venv"
-    debootstrap --variant=minbase --include=python3,python3-venv "$suite" "$rootfs" "$mirror" \
-        > "$build/debootstrap.log"
-    rm -rf "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/* \
-        "$rootfs"/usr/share/doc/* "$rootfs"/usr/share/man/*
-    tar -C "$rootfs" --numeric-owner -cf "$build/rootfs.tar" .
-    ctr=$(buildah from scratch)
-    buildah add "$ctr" "$build/rootfs.tar" / >/dev/null
-    buildah config --env PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
-        --env LANG=C.UTF-8 --cmd /bin/sh "$ctr"
-    buildah commit --quiet "$ctr" "$base_tag" >/dev/null
-    buildah rm "$ctr" >/dev/null
-    rm -rf "$rootfs" "$build/rootfs.tar"
-fi
-seconds[base]=$(elapsed "$t")
+build_base() {
+    if [ "$rebuild_base" = 1 ] || ! buildah inspect --type image "$base_tag" >/dev/null 2>&1; then
+        command -v debootstrap >/dev/null || { echo "needs debootstrap" >&2; exit 1; }
+        rootfs="$build/rootfs"
+        rm -rf "$rootfs"
+        log "base: debootstrap $suite minbase + python3 python3-venv"
+        debootstrap --variant=minbase --include=python3,python3-venv "$suite" "$rootfs" "$mirror" \
+            > "$build/debootstrap.log"
+        rm -rf "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/* \
+            "$rootfs"/usr/share/doc/* "$rootfs"/usr/share/man/*
+        tar -C "$rootfs" --numeric-owner -cf "$build/rootfs.tar" .
+        ctr=$(buildah from scratch)
+        buildah add "$ctr" "$build/rootfs.tar" / >/dev/null
+        buildah config --env PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
+            --env LANG=C.UTF-8 --cmd /bin/sh "$ctr"
+        buildah commit --quiet "$ctr" "$base_tag" >/dev/null
+        buildah rm "$ctr" >/dev/null
+        rm -rf "$rootfs" "$build/rootfs.tar"
+    fi
+}
 
 # --- 3. context: the repository as git sees it ----------------------------------------------
-t=$(now)
-context="$build/context"
-rm -rf "$context" && mkdir -p "$context"
-(cd "$repo" && git ls-files -z --cached --others --exclude-standard \
-    | while IFS= read -r -d '' f; do [ -f "$f" ] && printf '%s\0' "$f"; done \
-    | tar --null -T - -cf -) | tar -C "$context" -xf -
-mkdir -p "$context/deploy/wheelhouse"
-cp "$wheelhouse"/*.whl "$context/deploy/wheelhouse/"
-if [ -n "$model" ]; then
-    log "context: default model <- $model"
-    mkdir -p "$context/models/weights"
-    cp "$model" "$context/models/weights/monopair_lite.onnx"
-fi
-if [ ! -f "$context/models/weights/monopair_lite.onnx" ]; then
-    echo "no default model at models/weights/monopair_lite.onnx (pass --model FILE)" >&2
-    exit 1
-fi
-seconds[context]=$(elapsed "$t")
+make_context() {
+    context="$build/context"
+    rm -rf "$context" && mkdir -p "$context"
+    (cd "$repo" && git ls-files -z --cached --others --exclude-standard \
+        | while IFS= read -r -d '' f; do [ -f "$f" ] && printf '%s\0' "$f"; done \
+        | tar --null -T - -cf -) | tar -C "$context" -xf -
+    mkdir -p "$context/deploy/wheelhouse"
+    cp "$wheelhouse"/*.whl "$context/deploy/wheelhouse/"
+    if [ -n "$model" ]; then
+        log "context: default model <- $model"
+        mkdir -p "$context/models/weights"
+        cp "$model" "$context/models/weights/monopair_lite.onnx"
+    fi
+    if [ ! -f "$context/models/weights/monopair_lite.onnx" ]; then
+        echo "no default model at models/weights/monopair_lite.onnx (pass --model FILE)" >&2
+        exit 1
+    fi
+}
 
 # --- 4. build ---------------------------------------------------------------------------------
-t=$(now)
-log "build: buildah bud -> $tag"
-buildah bud --quiet --pull=never --format docker --layers=false \
-    --ignorefile "$context/deploy/Dockerfile.dockerignore" \
-    --build-arg PYTHON_IMAGE="$base_tag" -f "$context/deploy/Dockerfile" -t "$tag" \
-    "$context" > "$build/bud.log"
-seconds[build]=$(elapsed "$t")
+build_image() {
+    log "build: buildah bud -> $tag"
+    buildah bud --quiet --pull=never --format docker --layers=false \
+        --ignorefile "$context/deploy/Dockerfile.dockerignore" \
+        --build-arg PYTHON_IMAGE="$base_tag" -f "$context/deploy/Dockerfile" -t "$tag" \
+        "$context" > "$build/bud.log"
+}
+if [ "$skip_build" = 0 ]; then
+    t=$(now); build_base; seconds[base]=$(elapsed "$t")
+    t=$(now); make_context; seconds[context]=$(elapsed "$t")
+    t=$(now); build_image; seconds[build]=$(elapsed "$t")
+    log "build: done in ${seconds[build]} s"
+fi
+
 image_size=$(buildah images --noheading --format '{{.Size}}' "$tag")
-base_size=$(buildah images --noheading --format '{{.Size}}' "$base_tag")
-log "build: done in ${seconds[build]} s"
+base_size=$(buildah images --noheading --format '{{.Size}}' "$base_tag" 2>/dev/null || echo "")
 
 report() {
     "$python" - "$build/report.json" "$tag" "$image_size" "$base_size" "$1" \
-        "${seconds[wheelhouse]}" "${seconds[base]}" "${seconds[context]}" "${seconds[build]}" \
+        "${seconds[wheelhouse]:-}" "${seconds[base]:-}" "${seconds[context]:-}" "${seconds[build]:-}" \
         "${seconds[run]:-}" "${checks:-}" <<'EOF'
 import json, sys
 out, tag, size, base, ok, wh, base_s, ctx, build, run, checks = sys.argv[1:]
@@ -153,7 +161,8 @@ if [ "$run_checks" = 0 ]; then report 1; exit 0; fi
 
 # --- 5. run the image's ENTRYPOINT + CMD and check it ------------------------------------------
 t=$(now)
-config=$(buildah inspect --type image --format '{{json .Docker.Config}}' "$tag")
+config=$(buildah inspect --type image "$tag" \
+    | "$python" -c 'import json, sys; print(json.dumps(json.load(sys.stdin)["Docker"]["config"]))')
 mapfile -t argv < <(printf '%s' "$config" | "$python" -c '
 import json, sys
 c = json.load(sys.stdin)
@@ -221,11 +230,15 @@ for _ in $(seq 1 100); do kill -0 "$server" 2>/dev/null || break; sleep 0.1; don
 if kill -0 "$server" 2>/dev/null; then echo "server ignored SIGTERM for 10 s" >&2; exit 1; fi
 wait "$server" && status=0 || status=$?
 stop_s=$(elapsed "$tic")
-log "checks: SIGTERM -> exit status $status after $stop_s s"
+# uvicorn re-raises SIGTERM once it has drained (exit 143; buildah run reports it as 1), so
+# judge the shutdown by the service's own log line, not by the exit status
+drained=$(grep -c '"event": "shutdown", "drained": true' "$server_log" || true)
+log "checks: SIGTERM -> stopped after $stop_s s, drained log lines: $drained"
 checks=$(printf '%s' "$checks" | "$python" -c "
 import json, sys
-c = json.load(sys.stdin); c.update(healthcheck_rc=0, sigterm_exit_status=$status, sigterm_stop_s=$stop_s)
+c = json.load(sys.stdin)
+c.update(healthcheck_rc=0, sigterm_stop_s=$stop_s, sigterm_drained=$drained == 1)
 print(json.dumps(c))")
 seconds[run]=$(elapsed "$t")
-if [ "$status" != 0 ]; then report 0; exit 1; fi
+if [ "$drained" != 1 ]; then report 0; exit 1; fi
 report 1
