@@ -145,7 +145,8 @@ def validate_json(model: type[Fields], body: bytes) -> Fields:
 
 def validation_error(exc: ValidationError) -> ServiceError:
     first = exc.errors()[0]
-    field = ".".join(str(p) for p in first["loc"]) or None
+    # pydantic names union members in the location ("K.list[float]"): keep the field names
+    field = ".".join(str(p) for p in first["loc"] if "[" not in str(p)) or None
     kind = first["type"]
     if kind == "extra_forbidden":
         return invalid("unknown_field", f"unknown field {field!r}", field)

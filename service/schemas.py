@@ -52,9 +52,7 @@ class IntrinsicsFields(_Strict):
             try:
                 return json.loads(value)
             except ValueError:
-                raise ValueError(
-                    "K is not valid JSON (send [[fx,0,cx],[0,fy,cy],[0,0,1]])"
-                ) from None
+                raise ValueError("not valid JSON (send [[fx,0,cx],[0,fy,cy],[0,0,1]])") from None
         return value
 
 

@@ -845,3 +845,54 @@ def test_subprocess_server_memory_flat_and_graceful_shutdown(
             process.kill()
             process.wait()
         log_file.close()
+
+
+# ----------------------------------------------------------------------------- fuzzing
+
+FUZZ_BUDGET_S = 25.0
+
+
+def test_openapi_fuzzing_finds_no_500(server: LiveServer) -> None:
+    """schemathesis against the app's own OpenAPI: positive and negative data, time-bounded."""
+    schemathesis = pytest.importorskip("schemathesis")
+    from hypothesis import HealthCheck, given, settings
+
+    schema = schemathesis.openapi.from_url(server.url + "/openapi.json")
+    started = time.monotonic()
+    failures: list[str] = []
+    calls = {"n": 0}
+    operations = [result.ok() for result in schema.get_all_operations()]
+    assert {op.path for op in operations} >= {"/v1/detect", "/v1/detect/batch", "/readyz"}
+    for operation in operations:
+        posts = operation.method.upper() == "POST"
+        media_types = operation.get_request_payload_content_types() or [None]
+        modes = [schemathesis.GenerationMode.POSITIVE]
+        if posts:  # operations without parameters have no negative data
+            modes.append(schemathesis.GenerationMode.NEGATIVE)
+        for mode in modes:
+            for media_type in media_types:
+                strategy = operation.as_strategy(generation_mode=mode, media_type=media_type)
+
+                @given(case=strategy)
+                @settings(
+                    max_examples=60 if posts else 3,
+                    deadline=None,
+                    database=None,
+                    derandomize=True,
+                    suppress_health_check=list(HealthCheck),
+                )
+                def fuzz(case: Any) -> None:
+                    if time.monotonic() - started > FUZZ_BUDGET_S:
+                        return
+                    calls["n"] += 1
+                    response = case.call(base_url=server.url, timeout=30)
+                    status = response.status_code
+                    if status >= 500 and status not in (503, 504):
+                        failures.append(f"{status} {case.as_curl_command()}")
+                    if status >= 400:
+                        assert response.json()["error"]["status"] == status, response.text
+
+                fuzz()
+    assert not failures, failures[:3]
+    assert calls["n"] > 50
+    assert httpx.get(server.url + "/readyz").status_code == 200
