@@ -34,7 +34,7 @@ def warp_image(
     image: NDArray[np.uint8], affine: NDArray[np.float64], dst_size: tuple[int, int]
 ) -> NDArray[np.uint8]:
     """Apply a 2x3 affine with bilinear filtering; the border is mid-grey (the mean image)."""
-    return cv2.warpAffine(
+    warped = cv2.warpAffine(
         image,
         affine[:2],
         dst_size,
@@ -42,6 +42,7 @@ def warp_image(
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=(114, 114, 114),
     )
+    return np.asarray(warped, dtype=np.uint8)
 
 
 def to_network_input(image_rgb: NDArray[np.uint8], affine, dst_size) -> NDArray[np.uint8]:

@@ -116,7 +116,7 @@ def encode(
     K = layout.max_objects
     C = len(layout.classes)
     heatmap = np.zeros((C, H, W), np.float32)
-    t = {
+    t: dict[str, NDArray] = {
         "index": np.zeros(K, np.int64),
         "mask": np.zeros(K, np.float32),
         "mask_3d": np.zeros(K, np.float32),

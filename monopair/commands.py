@@ -54,7 +54,7 @@ def detect(args: argparse.Namespace) -> int:
     for name, image_path, cam in tqdm(jobs, desc="detect", unit="image", disable=out is None):
         camera = read_calib(cam).camera if isinstance(cam, Path) else cam
         image = decode_image(Path(image_path).read_bytes())
-        result = detector.detect(image, camera, options)  # type: ignore[arg-type]
+        result = detector.detect(image, camera, options)
         if args.format == "kitti":
             text = result_to_kitti(result, detector.classes)
             suffix = ".txt"
@@ -73,5 +73,5 @@ def detect(args: argparse.Namespace) -> int:
         if render_dir is not None:
             from viz.draw import save_rendering
 
-            save_rendering(render_dir / f"{name}.png", image, result, camera, detector.classes)  # type: ignore[arg-type]
+            save_rendering(render_dir / f"{name}.png", image, result, camera, detector.classes)
     return 0

@@ -44,6 +44,16 @@ def _declared_size(data: bytes, fmt: str) -> tuple[int, int] | None:
     return None
 
 
+def _decode_jpeg_fast(data: bytes) -> NDArray[np.uint8] | None:
+    """libjpeg-turbo decode; None when unavailable or when it refuses (OpenCV then tries)."""
+    if simplejpeg is None:
+        return None
+    try:
+        return np.asarray(simplejpeg.decode_jpeg(data, colorspace="RGB"), dtype=np.uint8)
+    except ValueError:
+        return None
+
+
 def decode_image(data: bytes, max_pixels: int = 4096 * 4096) -> NDArray[np.uint8]:
     """Decode JPEG or PNG bytes to an (H, W, 3) uint8 RGB array."""
     if not data:
@@ -56,17 +66,12 @@ def decode_image(data: bytes, max_pixels: int = 4096 * 4096) -> NDArray[np.uint8
         raise ImageError(
             f"image of {size[0]}x{size[1]} pixels exceeds the limit of {max_pixels}", too_large=True
         )
-    image: NDArray[np.uint8] | None = None
-    if fmt == "jpeg" and simplejpeg is not None:
-        try:
-            image = simplejpeg.decode_jpeg(data, colorspace="RGB")
-        except ValueError:
-            image = None
+    image = _decode_jpeg_fast(data) if fmt == "jpeg" else None
     if image is None:
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
             raise ImageError(f"corrupt or truncated {fmt.upper()} image")
-        image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        image = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
     if image.shape[0] * image.shape[1] > max_pixels:
         raise ImageError(
             f"image of {image.shape[1]}x{image.shape[0]} pixels exceeds the limit of {max_pixels}",
