@@ -552,6 +552,9 @@ def test_deadline_gives_504_and_the_work_stops(model_path: Path, frame_png: byte
 def test_unusable_model_not_ready_and_503_with_reason(
     tmp_path: Path, frame_png: bytes, problem: str
 ) -> None:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
     path = tmp_path / "model.onnx"
     if problem == "corrupt":
         path.write_bytes(b"\x08\x07this is not an onnx protobuf" * 50)
@@ -570,6 +573,11 @@ def test_unusable_model_not_ready_and_503_with_reason(
         assert detect.json()["error"]["message"] == ready["reason"]
         assert http.get("/v1/model").status_code == 503
         assert http.get("/healthz").status_code == 200
+        with connect(ws_url(live)) as ws:
+            assert json.loads(ws.recv(timeout=10))["error"]["code"] == "model_unavailable"
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1013
 
 
 # ----------------------------------------------------------------------------- stream + batch
@@ -676,6 +684,9 @@ def test_batch_request_problems_are_4xx(client: httpx.Client, frame_png: bytes) 
     render = client.post("/v1/detect/batch", data=PINHOLE | {"render": "true"}, files=one)
     assert render.json()["error"]["code"] == "unknown_field"
     assert client.post("/v1/detect/batch", json={"images": []}).status_code == 415
+    many = [("images", (f"{n}.png", frame_png[:64], "image/png")) for n in range(33)]
+    too_many = client.post("/v1/detect/batch", data=PINHOLE, files=many)
+    assert too_many.status_code == 422 and too_many.json()["error"]["code"] == "too_many_images"
 
 
 # ----------------------------------------------------------------------------- render + page
