@@ -229,6 +229,7 @@ class Sample:
     latency_s: float  # from the due time to the full response (or the failure)
     status: int  # HTTP status; 0 when no response came back
     error: str = ""  # "", "timeout", "connect" or another transport error class
+    lag_s: float = 0.0  # open loop: how late the client sent it (in-flight cap, own CPU)
 
 
 @dataclass(frozen=True)
@@ -247,6 +248,8 @@ class LevelResult:
     rate_503: float
     error_rate: float  # answers other than 200/503 plus transport failures, per request
     timeouts: int  # client-side timeouts (no answer within --timeout)
+    sent_rps: float  # requests actually sent per second (open loop: did the client keep up?)
+    send_lag_ms: dict[str, float | None]  # open loop: send time minus due time
     server_stages: dict[str, dict[str, float]] = field(default_factory=dict)
     server_counters: dict[str, dict[str, float]] = field(default_factory=dict)
 
@@ -284,7 +287,17 @@ def summarize(
         rate_503=round(statuses.get("503", 0) / n, 4) if n else 0.0,
         error_rate=round(failures / n, 4) if n else 0.0,
         timeouts=statuses.get("timeout", 0),
+        sent_rps=_send_rate(samples),
+        send_lag_ms=latency_summary([s.lag_s for s in samples]),
     )
+
+
+def _send_rate(samples: Sequence[Sample]) -> float:
+    """Requests sent per second: (n - 1) over the span from the first send to the last."""
+    sends = sorted(s.due_s + s.lag_s for s in samples)
+    if len(sends) < 2 or sends[-1] <= sends[0]:
+        return 0.0
+    return round((len(sends) - 1) / (sends[-1] - sends[0]), 3)
 
 
 async def _send(client, url: str, body: bytes, headers: dict[str, str]) -> tuple[int, str]:
@@ -334,8 +347,9 @@ async def run_level(
         stop_at = start + max_duration_s
 
         async def one(due: float) -> None:
+            lag = loop.time() - due
             status, error = await _send(client, url, body, headers)
-            samples.append(Sample(due - start, loop.time() - due, status, error))
+            samples.append(Sample(due - start, loop.time() - due, status, error, lag))
 
         if rate_rps is None:
             issued = 0

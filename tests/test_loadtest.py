@@ -140,7 +140,7 @@ def test_summarize_counts_statuses_and_rates() -> None:
     samples = (
         [Sample(0.1 * i, 0.020, 200) for i in range(6)]
         + [Sample(0.7, 0.001, 503), Sample(0.8, 0.001, 503)]
-        + [Sample(0.9, 0.050, 500), Sample(1.0, 30.0, 0, "timeout")]
+        + [Sample(0.9, 0.050, 500), Sample(1.0, 30.0, 0, "timeout", lag_s=0.5)]
     )
     level = summarize(samples, concurrency=4, rate_rps=None, wall_s=2.0)
     assert level.requests == 10
@@ -152,6 +152,9 @@ def test_summarize_counts_statuses_and_rates() -> None:
     assert level.timeouts == 1
     assert level.latency_ms["p50"] == pytest.approx(20.0)
     assert level.latency_all_ms["max"] == pytest.approx(50.0)
+    # 10 sends from 0 s to 1.5 s (the last one 0.5 s late): 9 intervals in 1.5 s
+    assert level.sent_rps == 6.0
+    assert level.send_lag_ms["max"] == 500.0 and level.send_lag_ms["p50"] == 0.0
 
 
 # ----------------------------------------------------------------------------- frames
@@ -284,4 +287,5 @@ def test_open_loop_rate_is_kept(server: str, tmp_path) -> None:
     assert level["rate_rps"] == 10.0 and level["requests"] == 8
     # 8 arrivals 0.1 s apart: the last is due at 0.7 s, so the level lasts at least that
     assert level["wall_s"] >= 0.7
+    assert level["sent_rps"] == pytest.approx(10.0, rel=0.25)  # the client kept the schedule
     assert level["status_counts"].get("200", 0) >= 1
