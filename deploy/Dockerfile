@@ -1,4 +1,3 @@
-# syntax=docker/dockerfile:1
 # MonoPair inference service: CPU only, runtime dependencies only (no torch), default model
 # inside, non-root. Build from the repository root after filling the wheelhouse:
 #
