@@ -8,10 +8,10 @@ import asyncio
 import json
 import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
@@ -42,6 +42,7 @@ from .schemas import BatchFields, DetectFields, DetectJsonRequest, DetectRespons
 from .settings import ServiceSettings, available_cpus, plan_threads
 from .stream import run_stream
 
+T = TypeVar("T")
 log = logging.getLogger("monopair.service")
 STATIC = Path(__file__).parent / "static"
 DETECT_FIELDS = frozenset(DetectFields.model_fields)
@@ -131,7 +132,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         received = time.perf_counter()
         _reject_query(request)
         predictor.ensure_capacity()
-        fields, image = await _read_detect(request, settings)
+        fields, image = await _within(settings, _read_detect(request, settings))
         upload_ms = (time.perf_counter() - received) * 1000.0
         sniff_image(image)
         camera = resolve_camera(fields)
@@ -178,12 +179,15 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             raise invalid("missing_field", "field 'images' is required (files)", "images")
         if _mime(request) != "multipart/form-data":
             _empty_or_unsupported(request, "multipart/form-data")
-        form = await read_multipart(
-            request,
-            settings.max_batch_bytes,
-            frozenset({"images"}),
-            BATCH_FIELDS,
-            max_files=settings.max_batch_images + 2,
+        form = await _within(
+            settings,
+            read_multipart(
+                request,
+                settings.max_batch_bytes,
+                frozenset({"images"}),
+                BATCH_FIELDS,
+                max_files=settings.max_batch_images + 2,
+            ),
         )
         uploads = form.files.get("images", [])
         if not uploads:
@@ -207,6 +211,18 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         await run_stream(websocket, predictor, settings, metrics)
 
     return app
+
+
+async def _within(settings: ServiceSettings, reading: Awaitable[T]) -> T:
+    """The upload, read under the request deadline (408: a client too slow to send it)."""
+    try:
+        return await asyncio.wait_for(reading, timeout=settings.request_timeout_s)
+    except TimeoutError:
+        raise ServiceError(
+            408,
+            "request_timeout",
+            f"the upload took longer than {settings.request_timeout_s:g} s",
+        ) from None
 
 
 def _options(fields: BatchFields | DetectFields) -> PipelineOptions:
@@ -450,6 +466,7 @@ def _batch_request_body(max_images: int) -> dict[str, Any]:
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     400: {"model": ErrorResponse, "description": "empty or malformed body"},
+    408: {"model": ErrorResponse, "description": "the upload outlived the request deadline"},
     413: {"model": ErrorResponse, "description": "upload over the byte or pixel limit"},
     415: {"model": ErrorResponse, "description": "not JPEG/PNG, or an unsupported body type"},
     422: {"model": ErrorResponse, "description": "bad intrinsics, options or unknown fields"},

@@ -15,6 +15,7 @@ gets ``{"error": {...}}`` and close code 1008; a model that is not ready, 1013.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 from collections import deque
@@ -50,8 +51,10 @@ class Frame:
 
 
 async def _refuse(websocket: WebSocket, error: ServiceError, code: int) -> None:
-    await websocket.send_text(error.to_json().decode())
-    await websocket.close(code)
+    """Say what is wrong, then close (quietly, if the client has already gone)."""
+    with contextlib.suppress(*CLIENT_GONE):
+        await websocket.send_text(error.to_json().decode())
+        await websocket.close(code)
 
 
 async def _read_config(websocket: WebSocket) -> tuple[Calibration, PipelineOptions] | None:

@@ -533,18 +533,35 @@ def test_overload_answers_503_at_once_never_500(model_path: Path, frame_png: byt
         assert httpx.get(live.url + "/readyz").status_code == 200
 
 
-def test_deadline_gives_504_and_the_work_stops(model_path: Path, frame_png: bytes) -> None:
-    settings = settings_for(model_path, request_timeout_s=0.001, warmup_runs=0)
+def test_deadline_gives_504_and_the_work_stops(
+    model_path: Path, frame_jpg: bytes, frame_png: bytes
+) -> None:
+    settings = settings_for(model_path, request_timeout_s=0.05, warmup_runs=0)
     with LiveServer(settings) as live:
         live.wait_ready()
         with httpx.Client(base_url=live.url, timeout=30) as http:
-            response = post_detect(http, frame_png, PINHOLE)
+            tic = time.perf_counter()
+            heavy = PINHOLE | ALL_CLASSES_OPTIONS  # top-K and the pair solve: well over 50 ms
+            response = post_detect(http, frame_jpg, heavy)
             assert response.status_code == 504
             assert response.json()["error"]["code"] == "deadline_exceeded"
+            assert time.perf_counter() - tic < 2.0
             deadline = time.monotonic() + 10
             while metric_value(http.get("/metrics").text, "monopair_in_flight") > 0:
-                assert time.monotonic() < deadline
+                assert time.monotonic() < deadline, "abandoned work kept running"
                 time.sleep(0.01)
+
+            def slow_upload() -> Iterator[bytes]:
+                yield b"--b\r\nContent-Disposition: form-data; name=image; filename=a\r\n\r\n"
+                time.sleep(0.5)
+                yield frame_png + b"\r\n--b--\r\n"
+
+            slow = http.post(
+                "/v1/detect",
+                content=slow_upload(),
+                headers={"Content-Type": "multipart/form-data; boundary=b"},
+            )
+            assert slow.status_code == 408 and slow.json()["error"]["code"] == "request_timeout"
             assert http.get("/readyz").status_code == 200
 
 
