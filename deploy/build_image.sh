@@ -123,10 +123,15 @@ make_context() {
 # --- 4. build ---------------------------------------------------------------------------------
 build_image() {
     log "build: buildah bud -> $tag"
+    previous=$(buildah images --noheading --format '{{.ID}}' "$tag" 2>/dev/null || true)
     buildah bud --quiet --pull=never --format docker --layers=false \
         --ignorefile "$context/deploy/Dockerfile.dockerignore" \
         --build-arg PYTHON_IMAGE="$base_tag" -f "$context/deploy/Dockerfile" -t "$tag" \
         "$context" > "$build/bud.log"
+    # the image this tag named before is now dangling: remove it (vfs stores full copies)
+    if [ -n "$previous" ] && [ "$previous" != "$(buildah images --noheading --format '{{.ID}}' "$tag")" ]; then
+        buildah rmi "$previous" >/dev/null 2>&1 || true
+    fi
 }
 if [ "$skip_build" = 0 ]; then
     t=$(now); build_base; seconds[base]=$(elapsed "$t")
@@ -228,7 +233,7 @@ tic=$(now)
 kill -TERM "$pid"
 for _ in $(seq 1 100); do kill -0 "$server" 2>/dev/null || break; sleep 0.1; done
 if kill -0 "$server" 2>/dev/null; then echo "server ignored SIGTERM for 10 s" >&2; exit 1; fi
-wait "$server" && status=0 || status=$?
+wait "$server" || true  # its status is 1 or 143 either way; see below
 stop_s=$(elapsed "$tic")
 # uvicorn re-raises SIGTERM once it has drained (exit 143; buildah run reports it as 1), so
 # judge the shutdown by the service's own log line, not by the exit status
