@@ -443,15 +443,19 @@ def render_markdown(report: dict, image_rel: str) -> str:
         "is about twice the service time; two workers run them side by side, each inference "
         "on one thread.",
         "",
-        "| workers x ORT threads | single p50 ms | p99 at 2 ms | saturation req/s | "
-        "ORT alone inf/s | server inference ms (single) |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| workers x ORT threads | single p50 ms | p99 at 2 ms | p99 at 2 / single p50 | "
+        "saturation req/s | ORT alone inf/s | saturation / ORT alone | "
+        "server inference ms (single) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in report["plans"]:
+        ratio = (row["c2_p99_ms"] or float("nan")) / (row["single_p50_ms"] or float("nan"))
         lines.append(
             f"| {row['workers']} x {row['intra_op_threads']} | {_ms(row['single_p50_ms'])} | "
-            f"{_ms(row['c2_p99_ms'])} | {row['saturation_rps']:.2f} | "
-            f"{row['ort_alone_rps']:.2f} | {row['server_inference_ms']:.1f} |"
+            f"{_ms(row['c2_p99_ms'])} | {ratio:.2f} | {row['saturation_rps']:.2f} | "
+            f"{row['ort_alone_rps']:.2f} | "
+            f"{100 * row['saturation_rps'] / row['ort_alone_rps']:.0f}% | "
+            f"{row['server_inference_ms']:.1f} |"
         )
     lines += [""]
     over = report["overload"]
