@@ -24,6 +24,7 @@ import json
 import math
 import secrets
 import socket
+import sys
 import time
 import urllib.parse
 from collections import Counter
@@ -552,7 +553,11 @@ def main(args: argparse.Namespace) -> int:
         await wait_ready(base_url, timeout_s=min(60.0, args.timeout * 2))
         return await run_load(base_url, frame, config)
 
-    levels = [asdict(level) for level in asyncio.run(go())]
+    try:
+        levels = [asdict(level) for level in asyncio.run(go())]
+    except TimeoutError as exc:  # nothing listening, or a server that never gets ready
+        print(f"monopair loadtest: error: {exc}", file=sys.stderr)
+        return 2
     report = {
         "title": "monopair loadtest",
         "url": base_url,

@@ -82,6 +82,17 @@ def test_cli_refuses_a_remote_url_before_sending_anything(tmp_path, capsys) -> N
     assert not out.exists()
 
 
+def test_cli_reports_a_server_that_is_not_there(tmp_path, capsys) -> None:
+    port = _free_port()  # nothing listens on it
+    out = tmp_path / "out"
+    args = ["loadtest", f"http://127.0.0.1:{port}", "--timeout", "0.5", "--out", str(out)]
+    tic = time.monotonic()
+    assert cli.main(args) == 2
+    assert time.monotonic() - tic < 10
+    assert "not ready" in capsys.readouterr().err
+    assert not out.exists()
+
+
 # ----------------------------------------------------------------------------- metrics
 
 BEFORE = """\
