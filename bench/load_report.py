@@ -278,7 +278,13 @@ def run(args: argparse.Namespace) -> dict:
         report["plans"].append(_plan_row(measure_plan(model, args, COMPARE_LEVELS, plan)))
     report |= {
         "generated": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        "command": "python bench/load_report.py" + (" --quick" if args.quick else ""),
+        "command": " ".join(
+            ["python bench/load_report.py"]
+            + (["--quick"] if args.quick else [])
+            + ([] if model == DEFAULT_MODEL else ["--model", str(model)])
+        ),
+        "default_model": model.resolve() == DEFAULT_MODEL.resolve(),
+        "quick": bool(args.quick),
         "machine": host,
     }
     return report
@@ -365,6 +371,22 @@ def _ms(v: float | None) -> str:
     return "-" if v is None else f"{v:.1f}"
 
 
+def _caveats(report: dict) -> list[str]:
+    """A warning paragraph when this is not the real thing (another model, small counts)."""
+    notes = []
+    if not report.get("default_model", True):
+        notes.append(f"measured with `{report['model']['path']}`, not the embedded default model")
+    if report.get("quick"):
+        notes.append("`--quick` counts: percentiles of a few dozen requests")
+    if not notes:
+        return []
+    return [
+        "> **Provisional**: " + "; ".join(notes) + ". Regenerate with "
+        "`python bench/load_report.py` once the default model is in place.",
+        "",
+    ]
+
+
 def render_markdown(report: dict, image_rel: str) -> str:
     m, s = report["machine"], report["settings"]
     single = report["single"]
@@ -383,6 +405,7 @@ def render_markdown(report: dict, image_rel: str) -> str:
         f"{s['request_timeout_s']:.0f} s. Frame: the synthetic 1242x375 JPEG of "
         "`monopair loadtest` with the KITTI P2, pair refinement on (the service default).",
         "",
+        *_caveats(report),
         f"![latency, throughput and RSS]({image_rel})",
         "",
         "## Single stream (concurrency 1)",
@@ -588,7 +611,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--doc", default=str(REPO / "docs" / "load.md"))
     p.add_argument("--img", default=str(REPO / "docs" / "img" / "load.png"))
     p.add_argument("--json", default=str(REPO / "test-artifacts" / "load_report.json"))
+    p.add_argument("--from-json", default=None, help="re-render a saved report, measure nothing")
     args = p.parse_args(argv)
+    if args.from_json:
+        report = json.loads(Path(args.from_json).read_text())
+        return write_outputs(report, Path(args.doc), Path(args.img))
     if args.quick:
         args.single, args.requests, args.overload, args.ort_seconds = 20, 30, 200, 3.0
     if not Path(args.model).is_file():
@@ -596,13 +623,18 @@ def main(argv: list[str] | None = None) -> int:
     report = run(args)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
-    doc, img = Path(args.doc), Path(args.img)
+    print(f"wrote {args.json}")
+    return write_outputs(report, Path(args.doc), Path(args.img))
+
+
+def write_outputs(report: dict, doc: Path, img: Path) -> int:
+    """The plot and the Markdown page; the target verdicts on stdout."""
     plot(report, img)
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text(render_markdown(report, os.path.relpath(img, doc.parent)))
     for name, measured, met in targets(report):
         print(f"{'PASS' if met else 'FAIL'}  {name}: {measured}")
-    print(f"wrote {doc}, {img}, {args.json}")
+    print(f"wrote {doc}, {img}")
     return 0
 
 
