@@ -1,0 +1,355 @@
+"""Faster variants of an exported MonoPair model: fused heads (fp32) and static int8 (QDQ).
+
+    python -m bench.quantize --model models/weights/monopair_lite.onnx \
+        --data /work/data/kitti_synth --out-fused F.onnx --out-int8 Q.onnx
+
+1. ``fuse_heads``: the 11 branch heads (paper Figure 1) all read the same feature map with a
+   3x3 conv + ReLU + 1x1 conv each. They become one 3x3 conv with all heads' filters stacked,
+   one ReLU, one block-diagonal 1x1 conv and a Split back into the branch outputs, so the
+   runtime does one large GEMM instead of eleven thin ones. Exact up to summation order.
+2. ``quantize_int8``: static QDQ quantization (uint8 activations, int8 per-channel weights),
+   activation ranges calibrated on letterboxed rendered train frames. The last 1x1 conv of
+   the heads, the activations and the in-graph peak extraction stay fp32: depth, sizes and
+   offsets are regressions whose 8-bit steps would be visible in the 3D boxes, and a
+   quantised heatmap would make ties for the 3x3 max-pool.
+
+Both outputs keep the input's names, metadata and layout, so ``OnnxModel`` loads them like
+the fp32 export. Whether int8 is good enough is decided by ``bench.accuracy`` (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import onnx
+from numpy.typing import NDArray
+from onnx import helper, numpy_helper
+
+from models.preprocess import letterbox_affine, to_network_input
+from models.runtime import OnnxModel
+
+
+@dataclass(frozen=True)
+class HeadChain:
+    """One branch head: ``conv`` (kxk) -> ``relu`` -> ``last`` (1x1), all reading ``source``."""
+
+    source: str
+    conv: onnx.NodeProto
+    relu: onnx.NodeProto
+    last: onnx.NodeProto
+
+
+def _attrs(node: onnx.NodeProto) -> dict[str, Any]:
+    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
+
+
+def _is_pointwise(node: onnx.NodeProto) -> bool:
+    a = _attrs(node)
+    return (
+        node.op_type == "Conv"
+        and list(a.get("kernel_shape", [])) == [1, 1]
+        and int(a.get("group", 1)) == 1
+        and list(a.get("strides", [1, 1])) == [1, 1]
+        and list(a.get("pads", [0, 0, 0, 0])) == [0, 0, 0, 0]
+        and list(a.get("dilations", [1, 1])) == [1, 1]
+    )
+
+
+def constant_tensors(graph: onnx.GraphProto) -> dict[str, NDArray]:
+    """Initializers, plus outputs of Identity nodes on them (the exporter's de-duplication of
+    equal parameters) and of Constant nodes, by tensor name."""
+    values = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    for node in graph.node:
+        if node.op_type == "Identity" and node.input[0] in values:
+            values[node.output[0]] = values[node.input[0]]
+        elif node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
+            values[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+    return values
+
+
+def find_head_chains(graph: onnx.GraphProto) -> list[HeadChain]:
+    """The largest group of conv -> ReLU -> 1x1 conv chains sharing one input tensor and the
+    same first-conv attributes (the branch heads); empty if there are fewer than two."""
+    weights = set(constant_tensors(graph))
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    outputs = {o.name for o in graph.output}
+    groups: dict[tuple[str, str], list[HeadChain]] = {}
+    for conv in graph.node:
+        if conv.op_type != "Conv" or any(n not in weights for n in conv.input[1:]):
+            continue
+        after = consumers.get(conv.output[0], [])
+        if len(after) != 1 or after[0].op_type != "Relu" or conv.output[0] in outputs:
+            continue
+        relu = after[0]
+        last = consumers.get(relu.output[0], [])
+        if len(last) != 1 or not _is_pointwise(last[0]) or relu.output[0] in outputs:
+            continue
+        if any(n not in weights for n in last[0].input[1:]):
+            continue
+        key = (conv.input[0], repr(sorted(_attrs(conv).items())))
+        groups.setdefault(key, []).append(HeadChain(conv.input[0], conv, relu, last[0]))
+    best = max(groups.values(), key=len, default=[])
+    return best if len(best) >= 2 else []
+
+
+def fuse_heads(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A copy of ``model`` with its branch heads fused (see the module docstring).
+
+    Raises ``ValueError`` when the graph has no group of at least two head chains."""
+    fused = onnx.ModelProto()
+    fused.CopyFrom(model)
+    graph = fused.graph
+    chains = find_head_chains(graph)
+    if not chains:
+        raise ValueError("no group of conv -> ReLU -> 1x1 conv heads sharing an input found")
+    init = constant_tensors(graph)
+
+    def weight_and_bias(node: onnx.NodeProto) -> tuple[NDArray, NDArray]:
+        w = init[node.input[1]]
+        b = init[node.input[2]] if len(node.input) > 2 and node.input[2] else np.zeros(w.shape[0])
+        return w, b.astype(w.dtype)
+
+    firsts = [weight_and_bias(c.conv) for c in chains]
+    lasts = [weight_and_bias(c.last) for c in chains]
+    w3 = np.concatenate([w for w, _ in firsts])
+    b3 = np.concatenate([b for _, b in firsts])
+    mids = [w.shape[0] for w, _ in firsts]
+    outs = [w.shape[0] for w, _ in lasts]
+    w1 = np.zeros((sum(outs), sum(mids), 1, 1), dtype=w3.dtype)  # block-diagonal 1x1
+    r = c = 0
+    for (w, _), n_out, n_mid in zip(lasts, outs, mids, strict=True):
+        w1[r : r + n_out, c : c + n_mid] = w
+        r, c = r + n_out, c + n_mid
+    b1 = np.concatenate([b for _, b in lasts])
+
+    prefix = "/heads_fused"
+    names = {
+        "w3": f"{prefix}/conv.weight",
+        "b3": f"{prefix}/conv.bias",
+        "w1": f"{prefix}/last.weight",
+        "b1": f"{prefix}/last.bias",
+        "split": f"{prefix}/split_sizes",
+    }
+    new_inits = [
+        numpy_helper.from_array(w3, names["w3"]),
+        numpy_helper.from_array(b3, names["b3"]),
+        numpy_helper.from_array(w1, names["w1"]),
+        numpy_helper.from_array(b1, names["b1"]),
+        numpy_helper.from_array(np.array(outs, dtype=np.int64), names["split"]),
+    ]
+    conv_attrs = _attrs(chains[0].conv)
+    new_nodes = [
+        helper.make_node(
+            "Conv",
+            [chains[0].source, names["w3"], names["b3"]],
+            [f"{prefix}/conv_output"],
+            name=f"{prefix}/conv",
+            **conv_attrs,
+        ),
+        helper.make_node(
+            "Relu", [f"{prefix}/conv_output"], [f"{prefix}/relu_output"], name=f"{prefix}/relu"
+        ),
+        helper.make_node(
+            "Conv",
+            [f"{prefix}/relu_output", names["w1"], names["b1"]],
+            [f"{prefix}/last_output"],
+            name=f"{prefix}/last",
+            kernel_shape=[1, 1],
+        ),
+        helper.make_node(
+            "Split",
+            [f"{prefix}/last_output", names["split"]],
+            [c.last.output[0] for c in chains],
+            name=f"{prefix}/split",
+            axis=1,
+        ),
+    ]
+    removed = {id(n) for c in chains for n in (c.conv, c.relu, c.last)}
+    position = min(i for i, n in enumerate(graph.node) if id(n) in removed)
+    kept = [n for n in graph.node if id(n) not in removed]
+    nodes = kept[:position] + new_nodes + kept[position:]
+    del graph.node[:]
+    graph.node.extend(nodes)
+    while True:  # drop the Identity nodes that only fed the removed heads
+        used = {name for n in graph.node for name in n.input} | {o.name for o in graph.output}
+        dead = [n for n in graph.node if n.op_type == "Identity" and n.output[0] not in used]
+        if not dead:
+            break
+        for n in dead:
+            graph.node.remove(n)
+    survivors = [i for i in graph.initializer if i.name in used]
+    del graph.initializer[:]
+    graph.initializer.extend(survivors + new_inits)
+    stale = {c.conv.output[0] for c in chains} | {c.relu.output[0] for c in chains}
+    value_info = [v for v in graph.value_info if v.name not in stale]
+    del graph.value_info[:]
+    graph.value_info.extend(value_info)
+    onnx.checker.check_model(fused)
+    return fused
+
+
+def final_head_convs(model: onnx.ModelProto) -> list[str]:
+    """Names of the convs whose outputs are the branch regressions (kept fp32 in int8)."""
+    chains = find_head_chains(model.graph)
+    if chains:
+        return [c.last.name for c in chains]
+    return [n.name for n in model.graph.node if n.name.startswith("/heads_fused/last")]
+
+
+def calibration_batches(
+    image_paths: Sequence[Path], input_size: tuple[int, int]
+) -> Iterator[NDArray[np.uint8]]:
+    """Letterboxed (1, 3, H, W) uint8 RGB batches, exactly as the runtime feeds the model."""
+    for path in image_paths:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"cannot read calibration image {path}")
+        rgb = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+        affine = letterbox_affine((rgb.shape[1], rgb.shape[0]), input_size)
+        yield to_network_input(rgb, affine, input_size)
+
+
+def quantize_int8(
+    fp32_path: str | Path,
+    out_path: str | Path,
+    image_paths: Sequence[Path],
+    calibrate_method: str = "minmax",
+) -> None:
+    """Static QDQ int8 of ``fp32_path`` (fused or not), calibrated on ``image_paths``."""
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    model = OnnxModel(fp32_path)  # refuses a non-MonoPair file before any work
+    layout, input_name = model.layout, model.input_name
+    size = (layout.input_width, layout.input_height)
+    source = onnx.load(str(fp32_path))
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.batches = calibration_batches(image_paths, size)
+
+        def get_next(self) -> dict[str, NDArray] | None:
+            batch = next(self.batches, None)
+            return None if batch is None else {input_name: batch}
+
+    methods = {
+        "minmax": CalibrationMethod.MinMax,
+        "entropy": CalibrationMethod.Entropy,
+        "percentile": CalibrationMethod.Percentile,
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        prepared = Path(tmp) / "prepared.onnx"
+        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        exclude = final_head_convs(onnx.load(str(prepared)))
+        quantize_static(
+            str(prepared),
+            str(out_path),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=["Conv", "Relu", "Add", "Resize"],
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            nodes_to_exclude=exclude,
+            calibrate_method=methods[calibrate_method],
+            calibration_providers=["CPUExecutionProvider"],
+            extra_options={"CalibMovingAverage": False, "CalibTensorRangeSymmetric": False},
+        )
+    quantized = onnx.load(str(out_path))
+    del quantized.metadata_props[:]
+    for prop in source.metadata_props:  # the layout, its hash and the training facts
+        entry = quantized.metadata_props.add()
+        entry.key, entry.value = prop.key, prop.value
+    entry = quantized.metadata_props.add()
+    entry.key, entry.value = "monopair.precision", "int8"
+    quantized.producer_name = source.producer_name
+    onnx.save(quantized, str(out_path))
+    OnnxModel(out_path)  # the result must load and validate like any export
+
+
+def output_agreement(
+    reference: OnnxModel, candidate: OnnxModel, batches: Sequence[NDArray[np.uint8]]
+) -> dict[str, float]:
+    """Per branch: max |candidate - reference| over ``batches``, relative to max |reference|."""
+    worst: dict[str, float] = {}
+    for batch in batches:
+        ref, got = reference.run(batch), candidate.run(batch)
+        for branch in reference.layout.branches:
+            a, b = ref[branch.name].astype(np.float64), got[branch.name].astype(np.float64)
+            err = float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(a))), 1e-12))
+            worst[branch.name] = max(worst.get(branch.name, 0.0), err)
+    return worst
+
+
+def split_images(root: Path, split: str, count: int) -> list[Path]:
+    """The first ``count`` frames of a KITTI-layout split, as image paths."""
+    from kitti.dataset import KittiDataset
+
+    ds = KittiDataset(root)
+    frames = ds.frames(split)[:count]
+    if not frames:
+        raise ValueError(f"no frames in split {split!r} under {root}")
+    return [ds.image_path(f) for f in frames]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--model", required=True, help="fp32 MonoPair export")
+    parser.add_argument("--data", default=None, help="KITTI-layout root (int8 calibration)")
+    parser.add_argument("--split", default="train", help="calibration split (never val)")
+    parser.add_argument("--frames", type=int, default=200, help="calibration frames")
+    parser.add_argument("--method", choices=("minmax", "entropy", "percentile"), default="minmax")
+    parser.add_argument("--out-fused", default=None, help="write the fused fp32 model here")
+    parser.add_argument("--out-int8", default=None, help="write the int8 model here")
+    args = parser.parse_args(argv)
+    if not (args.out_fused or args.out_int8):
+        parser.error("give --out-fused and/or --out-int8")
+    if args.out_int8 and not args.data:
+        parser.error("--out-int8 needs --data (calibration frames)")
+
+    reference = OnnxModel(args.model)
+    source = args.model
+    if args.out_fused:
+        onnx.save(fuse_heads(onnx.load(args.model)), args.out_fused)
+        source = args.out_fused
+    check: list[NDArray[np.uint8]] = []
+    if args.data:
+        size = (reference.layout.input_width, reference.layout.input_height)
+        check = list(calibration_batches(split_images(Path(args.data), "val", 4), size))
+    else:
+        rng = np.random.default_rng(0)
+        shape = (1, 3, reference.layout.input_height, reference.layout.input_width)
+        check = [rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(2)]
+    if args.out_fused:
+        err = output_agreement(reference, OnnxModel(args.out_fused), check)
+        print(f"wrote {args.out_fused}; worst relative error vs fp32 {max(err.values()):.1e}")
+    if args.out_int8:
+        images = split_images(Path(args.data), args.split, args.frames)
+        quantize_int8(source, args.out_int8, images, args.method)
+        err = output_agreement(reference, OnnxModel(args.out_int8), check)
+        print(f"wrote {args.out_int8} ({len(images)} calibration frames, {args.method})")
+        for name, value in err.items():
+            print(f"  {name:16s} max |int8 - fp32| / max |fp32| = {value:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

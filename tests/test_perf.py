@@ -1,0 +1,248 @@
+"""Correctness of the speed work: fused heads, int8 QDQ, the latency benchmark's pieces.
+
+No timing is asserted anywhere: these check that the faster paths compute the same thing.
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/ is not an installed package
+from bench.latency import (  # noqa: E402
+    Frame,
+    bench_http,
+    conv_flops,
+    decode_opencv,
+    decode_pil,
+    naive_preprocess,
+    summarize,
+    time_round_robin,
+)
+from bench.quantize import (  # noqa: E402
+    calibration_batches,
+    final_head_convs,
+    find_head_chains,
+    fuse_heads,
+    output_agreement,
+    quantize_int8,
+)
+from models.layout import Layout  # noqa: E402
+from models.preprocess import letterbox_affine, to_network_input  # noqa: E402
+from models.runtime import OnnxModel  # noqa: E402
+from models.types import Calibration  # noqa: E402
+from monopair.images import decode_image  # noqa: E402
+
+KITTI_P2 = (
+    "P2: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 "
+    "1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03\n"
+)
+
+
+def road_scene(seed: int, width: int = 1242, height: int = 375) -> np.ndarray:
+    """A BGR frame with structure (gradient sky, road, boxes) and sensor noise."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((height, width, 3), np.float32)
+    img[: height // 2] = np.linspace(230, 160, height // 2)[:, None, None]
+    img[height // 2 :] = 90.0
+    for _ in range(6):
+        x, y = int(rng.integers(0, width - 120)), int(rng.integers(height // 2, height - 60))
+        cv2.rectangle(img, (x, y), (x + 120, y + 50), tuple(rng.uniform(20, 220, 3).tolist()), -1)
+    img += rng.normal(0, 5, img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A MonoPair export of a tiny untrained network (32x96 input), through models.export."""
+    torch = pytest.importorskip("torch")
+    from models.export import export
+    from models.network import MonoPairNet, NetworkConfig
+
+    root = tmp_path_factory.mktemp("tiny")
+    torch.manual_seed(0)
+    layout = Layout(input_height=32, input_width=96)
+    cfg = NetworkConfig(
+        widths=(8, 8, 16, 16), blocks=(1, 1, 1, 1), feature_channels=8, head_channels=4
+    )
+    net = MonoPairNet(layout, cfg)
+    ckpt = root / "tiny.pt"
+    torch.save(
+        {"layout": layout.to_json(), "network": cfg.to_dict(), "model": net.state_dict()}, ckpt
+    )
+    path = root / "tiny.onnx"
+    export(ckpt, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def scene_images(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scenes")
+    paths = []
+    for seed in range(4):
+        p = root / f"{seed:06d}.png"
+        cv2.imwrite(str(p), road_scene(seed))
+        paths.append(p)
+    return paths
+
+
+def _batches(model: OnnxModel, n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    shape = (1, 3, model.layout.input_height, model.layout.input_width)
+    return [rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(n)]
+
+
+# ----------------------------------------------------------------------------- fused heads
+
+
+def test_fused_heads_give_the_same_outputs_with_fewer_convs(tiny_model, tmp_path):
+    original = onnx.load(str(tiny_model))
+    assert len(find_head_chains(original.graph)) == 11  # every branch head (paper Fig. 1)
+    fused_path = tmp_path / "fused.onnx"
+    onnx.save(fuse_heads(original), str(fused_path))
+    fused_proto = onnx.load(str(fused_path))
+    convs = [sum(n.op_type == "Conv" for n in m.graph.node) for m in (original, fused_proto)]
+    assert convs[1] == convs[0] - 2 * 11 + 2
+
+    reference, fused = OnnxModel(tiny_model), OnnxModel(fused_path)  # metadata still valid
+    assert fused.layout == reference.layout and fused.outputs == reference.outputs
+    for batch in _batches(reference, 3):
+        want, got = reference.run(batch), fused.run(batch)
+        for name in reference.outputs:
+            if name == "peak_indices":
+                continue
+            np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6, err_msg=name)
+        assert set(got["peak_indices"].ravel()) == set(want["peak_indices"].ravel())
+
+
+def _plain_graph(head: bool) -> onnx.ModelProto:
+    """x -> Conv3x3 -> Relu [-> Conv1x1]: one chain at most, so nothing to fuse."""
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.normal(size=(4, 3, 3, 3)).astype(np.float32), "w")
+    w1 = numpy_helper.from_array(rng.normal(size=(2, 4, 1, 1)).astype(np.float32), "w1")
+    nodes = [
+        helper.make_node("Conv", ["x", "w"], ["c"], kernel_shape=[3, 3], pads=[1, 1, 1, 1]),
+        helper.make_node("Relu", ["c"], ["r"]),
+    ]
+    out = "r"
+    if head:
+        nodes.append(helper.make_node("Conv", ["r", "w1"], ["y"], kernel_shape=[1, 1]))
+        out = "y"
+    graph = helper.make_graph(
+        nodes,
+        "plain",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 16, 16])],
+        [helper.make_tensor_value_info(out, TensorProto.FLOAT, None)],
+        [w, w1] if head else [w],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_fuse_heads_refuses_a_graph_without_a_group_of_heads():
+    for head in (False, True):
+        with pytest.raises(ValueError, match="no group"):
+            fuse_heads(_plain_graph(head))
+
+
+# ----------------------------------------------------------------------------- int8
+
+
+def test_int8_keeps_metadata_regressions_and_peaks_in_float(tiny_model, scene_images, tmp_path):
+    fused_path, int8_path = tmp_path / "fused.onnx", tmp_path / "int8.onnx"
+    onnx.save(fuse_heads(onnx.load(str(tiny_model))), str(fused_path))
+    quantize_int8(fused_path, int8_path, scene_images)
+    model = OnnxModel(int8_path)  # loads and validates as a MonoPair model
+    proto = onnx.load(str(int8_path))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta["monopair.precision"] == "int8"
+    assert meta["monopair.layout_hash"] == model.layout.hash
+
+    producers = {o: n for n in proto.graph.node for o in n.output}
+    inits = {i.name: i for i in proto.graph.initializer}
+    # the conv producing the branch regressions reads float weights, not a DequantizeLinear
+    for name in final_head_convs(onnx.load(str(fused_path))):
+        node = next(n for n in proto.graph.node if n.name == name)
+        assert node.input[1] in inits and inits[node.input[1]].data_type == TensorProto.FLOAT
+    # the 3x3 convs are quantised: their weights come through DequantizeLinear of int8
+    dq_convs = [
+        n
+        for n in proto.graph.node
+        if n.op_type == "Conv" and producers.get(n.input[1], n).op_type == "DequantizeLinear"
+    ]
+    assert len(dq_convs) >= 10
+    # nothing quantises the heatmap before the max-pool peak extraction
+    assert not [
+        n for n in proto.graph.node if n.op_type == "QuantizeLinear" and "heatmap" in n.input
+    ]
+
+    size = (model.layout.input_width, model.layout.input_height)
+    batches = list(calibration_batches(scene_images, size))
+    err = output_agreement(OnnxModel(tiny_model), model, batches)
+    assert set(err) == {b.name for b in model.layout.branches}
+    assert max(err.values()) < 0.25  # 8-bit activations: a few percent, not garbage
+
+
+# ----------------------------------------------------------------------------- bench pieces
+
+
+def test_conv_flops_counts_multiply_adds_of_every_conv():
+    model = _plain_graph(head=True)
+    # 3x3 conv 3->4 on 16x16 plus 1x1 conv 4->2 on 16x16, two FLOPs per multiply-add
+    assert conv_flops(model) == 2 * (16 * 16 * 4 * 3 * 9 + 16 * 16 * 2 * 4)
+
+
+def test_summarize_reports_median_and_p99():
+    s = summarize(list(range(1, 101)))
+    assert s["median"] == 50.5 and s["n"] == 100
+    assert s["p99"] == pytest.approx(99.01)
+    assert np.isnan(summarize([])["median"])
+
+
+def test_round_robin_times_every_call_after_warmup():
+    seen: dict[str, list[int]] = {"a": [], "b": []}
+    stats = time_round_robin({"a": seen["a"].append, "b": seen["b"].append}, repeats=5, warmup=2)
+    assert seen["a"] == seen["b"] == list(range(7))
+    assert stats["a"]["n"] == stats["b"]["n"] == 5
+
+
+def test_decoders_agree_on_a_jpeg():
+    ok, jpeg = cv2.imencode(".jpg", road_scene(1), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    ours = decode_image(jpeg.tobytes()).astype(np.int16)
+    for other in (decode_opencv(jpeg.tobytes()), decode_pil(jpeg.tobytes())):
+        assert other.shape == ours.shape
+        assert np.abs(other.astype(np.int16) - ours).mean() < 1.0  # RGB order, same picture
+
+
+def test_naive_preprocess_is_the_normalised_letterbox():
+    layout = Layout()
+    rgb = cv2.cvtColor(road_scene(2), cv2.COLOR_BGR2RGB)
+    size = (layout.input_width, layout.input_height)
+    ours = to_network_input(rgb, letterbox_affine((rgb.shape[1], rgb.shape[0]), size), size)
+    mean = np.asarray(layout.mean).reshape(1, 3, 1, 1) * 255
+    std = np.asarray(layout.std).reshape(1, 3, 1, 1) * 255
+    ours_normalised = (ours.astype(np.float64) - mean) / std
+    naive = naive_preprocess(rgb, layout)
+    assert naive.shape == ours_normalised.shape
+    # the same picture in the same place; bilinear sampling differs by up to half a pixel
+    assert np.abs(naive - ours_normalised)[..., 4:-4, 8:-8].mean() < 0.1
+
+
+def test_http_benchmark_posts_real_requests(tiny_model):
+    ok, jpeg = cv2.imencode(".jpg", road_scene(3))
+    frame = Frame("000003", jpeg.tobytes(), Calibration.from_K(np.eye(3)), KITTI_P2)
+    result = bench_http(str(tiny_model), [frame], requests=3, env={"MONOPAIR_WARMUP_RUNS": "1"})
+    assert result.errors == 0
+    assert result.round_trip["n"] == 3
+    assert {"image_decode", "preprocess", "inference", "head_decode", "total"} <= set(
+        result.server_stages
+    )
+    # the round trip contains the server's own total
+    assert result.round_trip["median"] >= result.server_total["median"] > 0
+    assert result.peak_rss_mb > 50 and result.rss_mb <= result.peak_rss_mb
+    json.dumps(result.__dict__)  # the report is JSON-ready
