@@ -28,6 +28,11 @@ class RuntimeOptions:
     inter_op_threads: int = 1
     allow_spinning: bool = True
     optimized_model_path: str | None = None  # save the optimised graph here (faster reloads)
+    denormal_as_zero: bool = True  # flush-to-zero: no slow microcode path for tiny activations
+    # Stop the intra-op threads' busy-wait when a run ends (spinning still bridges the gaps
+    # between the ops of one run): no CPU burnt between requests.
+    stop_spinning_after_run: bool = False
+    dynamic_block_base: int = 0  # > 0: ORT splits parallel loops into shrinking blocks
 
 
 @dataclass
@@ -56,6 +61,13 @@ def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
     so.add_session_config_entry(
         "session.intra_op.allow_spinning", "1" if options.allow_spinning else "0"
     )
+    so.add_session_config_entry(
+        "session.set_denormal_as_zero", "1" if options.denormal_as_zero else "0"
+    )
+    if options.stop_spinning_after_run:
+        so.add_session_config_entry("session.force_spinning_stop", "1")
+    if options.dynamic_block_base > 0:
+        so.add_session_config_entry("session.dynamic_block_base", str(options.dynamic_block_base))
     if options.optimized_model_path:
         so.optimized_model_filepath = options.optimized_model_path
     return so

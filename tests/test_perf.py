@@ -246,3 +246,26 @@ def test_http_benchmark_posts_real_requests(tiny_model):
     assert result.round_trip["median"] >= result.server_total["median"] > 0
     assert result.peak_rss_mb > 50 and result.rss_mb <= result.peak_rss_mb
     json.dumps(result.__dict__)  # the report is JSON-ready
+
+
+# ----------------------------------------------------------------------------- runtime
+
+
+def test_runtime_options_reach_the_session_and_keep_outputs(tiny_model):
+    from models.runtime import RuntimeOptions, _session_options
+
+    tuned = RuntimeOptions(intra_op_threads=2, stop_spinning_after_run=True, dynamic_block_base=4)
+    so = _session_options(tuned)
+    assert so.get_session_config_entry("session.force_spinning_stop") == "1"
+    assert so.get_session_config_entry("session.dynamic_block_base") == "4"
+    assert so.get_session_config_entry("session.set_denormal_as_zero") == "1"
+    assert so.intra_op_num_threads == 2
+    plain = _session_options(RuntimeOptions(denormal_as_zero=False, allow_spinning=False))
+    assert plain.get_session_config_entry("session.set_denormal_as_zero") == "0"
+    assert plain.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+
+    a, b = OnnxModel(tiny_model), OnnxModel(tiny_model, tuned)
+    for batch in _batches(a, 2, seed=5):
+        want, got = a.run(batch), b.run(batch)
+        for name in ("heatmap", "depth", "dimensions", "pair_distance"):
+            np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6)
