@@ -66,6 +66,12 @@ DEFAULT_CHECKPOINT = REPO / "runs" / "lite" / "last.pt"
 PEAK_GFLOPS = {"fp32": 143.0, "bf16": 510.0}
 PAPER_MS = 57.0  # MonoPair on a GTX 1080 Ti (paper, Table 2)
 JPEG_QUALITY = 90
+# Inference variants
+ORT_TUNED = "ORT tuned, fp32 export"
+ORT_DEFAULT = "ORT default SessionOptions"
+ORT_FUSED = "ORT tuned, fused heads fp32"
+ORT_INT8 = "ORT tuned, fused heads int8 QDQ"
+TORCH_EAGER = "PyTorch eager fp32"
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -429,25 +435,23 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     default_session = ort.InferenceSession(args.model, providers=["CPUExecutionProvider"])
     names = [o.name for o in default_session.get_outputs()]
     variants: dict[str, Callable[[int], object]] = {
-        "ORT, runtime options": lambda k: detector.model.run(batches[k % len(batches)]),
-        "ORT, default SessionOptions": lambda k: default_session.run(
-            names, {"image": batches[k % len(batches)]}
-        ),
+        ORT_TUNED: lambda k: detector.model.run(batches[k % len(batches)]),
+        ORT_DEFAULT: lambda k: default_session.run(names, {"image": batches[k % len(batches)]}),
     }
     tmp = tempfile.TemporaryDirectory()
-    models = {"ORT, runtime options": args.model}
+    models = {ORT_TUNED: str(args.model)}
     if not args.no_fuse:
         from bench.quantize import fuse_heads
 
         fused_path = str(Path(tmp.name) / "fused.onnx")
         onnx.save(fuse_heads(source), fused_path)
         fused = OnnxModel(fused_path, RuntimeOptions(**args.runtime))
-        variants["ORT, fused heads"] = lambda k: fused.run(batches[k % len(batches)])
-        models["ORT, fused heads"] = fused_path
+        variants[ORT_FUSED] = lambda k: fused.run(batches[k % len(batches)])
+        models[ORT_FUSED] = fused_path
     if args.int8:
         int8 = OnnxModel(args.int8, RuntimeOptions(**args.runtime))
-        variants["ORT, int8 QDQ"] = lambda k: int8.run(batches[k % len(batches)])
-        models["ORT, int8 QDQ"] = args.int8
+        variants[ORT_INT8] = lambda k: int8.run(batches[k % len(batches)])
+        models[ORT_INT8] = args.int8
     inference = time_round_robin(variants, repeats, warmup=3)
     torch_note = "skipped (--no-torch)"
     if not args.no_torch:
@@ -461,7 +465,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         else:
             time.sleep(0.5)
             inference |= time_round_robin(
-                {"PyTorch eager fp32": lambda k: eager(batches[k % len(batches)])},
+                {TORCH_EAGER: lambda k: eager(batches[k % len(batches)])},
                 repeats,
                 warmup=3,
             )
@@ -474,6 +478,15 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             )
             torch_note += f"; max |ORT - torch| over the outputs {diff:.2e}"
     stages["inference"] = inference
+    loads: dict[str, float] = {}
+    for name, path in models.items():
+        times = []
+        for _ in range(3):
+            tic = time.perf_counter()
+            OnnxModel(path, RuntimeOptions(**args.runtime))
+            times.append((time.perf_counter() - tic) * 1000.0)
+        loads[name] = float(np.median(times))
+    report["model_load"] = loads
     report["inference"] = {
         "model": str(args.model),
         "flops": flops,
@@ -579,20 +592,18 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         body = result_to_dict(result, classes)
         return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
 
-    e2e: dict[str, Callable[[int], object]] = {
-        "fp32": lambda k: end_to_end(k, detector),
-    }
-    if args.int8:
-        detector_int8 = Detector(args.int8, RuntimeOptions(**args.runtime))
-        e2e["int8"] = lambda k: end_to_end(k, detector_int8)
+    e2e: dict[str, Callable[[int], object]] = {}
+    for name, path in models.items():
+        d = detector if path == args.model else Detector(path, RuntimeOptions(**args.runtime))
+        e2e[name] = lambda k, d=d: end_to_end(k, d)
     stages["in_process_total"] = time_round_robin(e2e, repeats)
 
-    # --- HTTP
+    # --- HTTP: the service as configured (its own thread plan and ORT settings)
     report["http"] = {}
     if not args.no_http:
-        http_models = {"fp32": str(args.model)}
+        http_models = {ORT_TUNED: str(args.model)}
         if args.int8:
-            http_models["int8"] = str(args.int8)
+            http_models[ORT_INT8] = str(args.int8)
         for name, path in http_models.items():
             result = bench_http(path, frames, args.http_requests)
             report["http"][name] = result.__dict__
@@ -607,49 +618,68 @@ def _ms(s: dict[str, float]) -> str:
     return f"{s['median']:.2f} / {s['p99']:.2f}"
 
 
+# (row label, stage, ours, counterparts); rows whose variants were not measured are skipped
+TABLE: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
+    (
+        "image decode",
+        "image_decode",
+        "libjpeg-turbo (simplejpeg)",
+        ("OpenCV imdecode", "PIL"),
+    ),
+    (
+        "preprocess",
+        "preprocess",
+        "warpAffine uint8, normalise in graph",
+        ("resize + pad + numpy float normalise",),
+    ),
+    ("inference, fp32", "inference", ORT_TUNED, (ORT_DEFAULT, TORCH_EAGER)),
+    ("inference, fused heads", "inference", ORT_FUSED, (ORT_TUNED, ORT_DEFAULT, TORCH_EAGER)),
+    ("inference, int8", "inference", ORT_INT8, (ORT_TUNED, ORT_DEFAULT, TORCH_EAGER)),
+    ("head decode", "head_decode", "in-graph peaks", ("numpy peak extraction",)),
+    ("pair solve (frames)", "pair_solve", "vectorised", ("per-residual blocks",)),
+    (
+        "pair solve, 10 objects / 15 pairs",
+        "pair_solve_10_objects",
+        "vectorised",
+        ("per-residual blocks",),
+    ),
+    (
+        "serialize (JSON)",
+        "serialize",
+        "result_to_dict + json.dumps",
+        ("+ FastAPI jsonable_encoder",),
+    ),
+)
+
+
 def markdown(report: dict[str, Any]) -> str:
     """The results as markdown tables (ms: median / p99; ratios of medians)."""
     stages = report["stages"]
-    ours = {
-        "image_decode": "libjpeg-turbo (simplejpeg)",
-        "preprocess": "warpAffine uint8, normalise in graph",
-        "inference": "ORT, runtime options",
-        "head_decode": "in-graph peaks",
-        "pair_solve": "vectorised",
-        "pair_solve_10_objects": "vectorised",
-        "serialize": "result_to_dict + json.dumps",
-    }
-    labels = {
-        "image_decode": "image decode",
-        "preprocess": "preprocess",
-        "inference": "inference",
-        "head_decode": "head decode",
-        "pair_solve": "pair solve (frames)",
-        "pair_solve_10_objects": "pair solve, 10 objects / 15 pairs",
-        "serialize": "serialize (JSON)",
-    }
     lines = [
         "| stage | ours | median / p99 (ms) | counterpart | median / p99 (ms) | counterpart / ours |",
         "|---|---|---|---|---|---|",
     ]
-    for stage, label in labels.items():
+    for label, stage, ours, counterparts in TABLE:
         rows = stages[stage]
-        base = rows[ours[stage]]
-        others = [(n, s) for n, s in rows.items() if n != ours[stage]]
+        if ours not in rows:
+            continue
+        base = rows[ours]
+        others = [(n, rows[n]) for n in counterparts if n in rows]
         for i, (name, s) in enumerate(others):
             first = i == 0
             lines.append(
-                f"| {label if first else ''} | {ours[stage] if first else ''} "
+                f"| {label if first else ''} | {ours if first else ''} "
                 f"| {_ms(base) if first else ''} | {name} | {_ms(s)} "
                 f"| {s['median'] / base['median']:.2f}x |"
             )
     inf = report["inference"]
     lines += [
         "",
-        f"Model: `{Path(inf['model']).name}`, {inf['flops'] / 1e9:.2f} GFLOP per frame "
+        f"Model `{Path(inf['model']).name}`: {inf['flops'] / 1e9:.2f} GFLOP per frame "
         f"(convs, counted from the ONNX graph). PyTorch: {inf['torch']}.",
         "",
-        "| inference variant | median / p99 (ms) | GFLOP/s | of fp32 peak (143) | of bf16 peak (510) |",
+        "| inference variant | median / p99 (ms) | GFLOP/s | of fp32 peak (143) "
+        "| of bf16 peak (510) |",
         "|---|---|---|---|---|",
     ]
     for name, s in stages["inference"].items():
@@ -658,7 +688,10 @@ def markdown(report: dict[str, Any]) -> str:
             f"| {name} | {_ms(s)} | {g:.0f} | {100 * g / PEAK_GFLOPS['fp32']:.0f}% "
             f"| {100 * g / PEAK_GFLOPS['bf16']:.0f}% |"
         )
-    lines += ["", "| in-process total (decode + detect + JSON) | median / p99 (ms) |", "|---|---|"]
+    if "model_load" in report:
+        lines += ["", "| session create (ms, median of 3) | |", "|---|---|"]
+        lines += [f"| {k} | {v:.0f} |" for k, v in report["model_load"].items()]
+    lines += ["", "| in process: decode + detect + JSON | median / p99 (ms) |", "|---|---|"]
     for name, s in stages["in_process_total"].items():
         lines.append(f"| {name} | {_ms(s)} |")
     if report["http"]:

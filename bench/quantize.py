@@ -20,6 +20,7 @@ the fp32 export. Whether int8 is good enough is decided by ``bench.accuracy`` (d
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -297,6 +298,30 @@ def output_agreement(
     return worst
 
 
+MAX_AP_DROP = 1.0  # AP40 points, Car moderate 3D@0.5: the most int8 may lose to be kept
+
+
+def accuracy_verdict(
+    fp32_report: dict[str, Any], int8_report: dict[str, Any], max_drop: float = MAX_AP_DROP
+) -> dict[str, Any]:
+    """Compare two ``bench.accuracy --json`` reports of the same frames: Car AP40 3D@0.5
+    ("loose") and 3D@0.7 ("strict"), moderate, refinement off and on. int8 is kept when the
+    moderate 3D@0.5 drops by less than ``max_drop`` points with refinement off and on."""
+    if fp32_report.get("frames") != int8_report.get("frames"):
+        raise ValueError(
+            f"the reports cover different frames: {fp32_report.get('frames')} vs "
+            f"{int8_report.get('frames')}"
+        )
+    rows = {}
+    for refinement in ("refinement_off", "refinement_on"):
+        for setting, iou in (("loose", "0.5"), ("strict", "0.7")):
+            a = fp32_report[refinement]["Car"][setting]["3d"]["AP40"][1]
+            b = int8_report[refinement]["Car"][setting]["3d"]["AP40"][1]
+            rows[f"{refinement} 3D@{iou}"] = {"fp32": a, "int8": b, "drop": a - b}
+    drops = [rows[f"{r} 3D@0.5"]["drop"] for r in ("refinement_off", "refinement_on")]
+    return {"frames": fp32_report["frames"], "rows": rows, "keep": max(drops) < max_drop}
+
+
 def split_images(root: Path, split: str, count: int) -> list[Path]:
     """The first ``count`` frames of a KITTI-layout split, as image paths."""
     from kitti.dataset import KittiDataset
@@ -312,16 +337,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--model", required=True, help="fp32 MonoPair export")
+    parser.add_argument("--model", default=None, help="fp32 MonoPair export")
     parser.add_argument("--data", default=None, help="KITTI-layout root (int8 calibration)")
     parser.add_argument("--split", default="train", help="calibration split (never val)")
     parser.add_argument("--frames", type=int, default=200, help="calibration frames")
     parser.add_argument("--method", choices=("minmax", "entropy", "percentile"), default="minmax")
     parser.add_argument("--out-fused", default=None, help="write the fused fp32 model here")
     parser.add_argument("--out-int8", default=None, help="write the int8 model here")
+    parser.add_argument(
+        "--verdict",
+        nargs=2,
+        metavar=("FP32_JSON", "INT8_JSON"),
+        help="compare two bench.accuracy --json reports instead: keep int8 or not",
+    )
     args = parser.parse_args(argv)
+    if args.verdict:
+        fp32, int8 = (json.loads(Path(p).read_text()) for p in args.verdict)
+        verdict = accuracy_verdict(fp32, int8)
+        print(f"Car AP40 moderate on {verdict['frames']} frames (fp32 -> int8):")
+        for name, row in verdict["rows"].items():
+            print(f"  {name:22s} {row['fp32']:6.2f} -> {row['int8']:6.2f}  ({-row['drop']:+.2f})")
+        print("keep int8" if verdict["keep"] else f"reject int8: 3D@0.5 drops >= {MAX_AP_DROP}")
+        return 0 if verdict["keep"] else 1
     if not (args.out_fused or args.out_int8):
         parser.error("give --out-fused and/or --out-int8")
+    if not args.model:
+        parser.error("--model is required")
     if args.out_int8 and not args.data:
         parser.error("--out-int8 needs --data (calibration frames)")
 

@@ -25,6 +25,7 @@ from bench.latency import (  # noqa: E402
     time_round_robin,
 )
 from bench.quantize import (  # noqa: E402
+    accuracy_verdict,
     calibration_batches,
     final_head_convs,
     find_head_chains,
@@ -185,6 +186,31 @@ def test_int8_keeps_metadata_regressions_and_peaks_in_float(tiny_model, scene_im
     err = output_agreement(OnnxModel(tiny_model), model, batches)
     assert set(err) == {b.name for b in model.layout.branches}
     assert max(err.values()) < 0.25  # 8-bit activations: a few percent, not garbage
+
+
+def _accuracy_report(frames: int, loose_moderate: tuple[float, float]) -> dict:
+    def car(ap: float) -> dict:
+        return {
+            "Car": {
+                "loose": {"3d": {"AP40": [ap + 5, ap, ap - 3]}},
+                "strict": {"3d": {"AP40": [ap / 2 + 1, ap / 2, ap / 2 - 1]}},
+            }
+        }
+
+    off, on = loose_moderate
+    return {"frames": frames, "refinement_off": car(off), "refinement_on": car(on)}
+
+
+def test_int8_verdict_keeps_only_a_drop_under_one_point_with_and_without_refinement():
+    fp32 = _accuracy_report(800, (30.0, 32.0))
+    kept = accuracy_verdict(fp32, _accuracy_report(800, (29.2, 31.5)))
+    assert kept["keep"]
+    assert kept["rows"]["refinement_off 3D@0.5"]["drop"] == pytest.approx(0.8)
+    assert kept["rows"]["refinement_on 3D@0.7"]["fp32"] == 16.0
+    # a 1.0 point drop with refinement on alone is enough to reject
+    assert not accuracy_verdict(fp32, _accuracy_report(800, (30.0, 31.0)))["keep"]
+    with pytest.raises(ValueError, match="different frames"):
+        accuracy_verdict(fp32, _accuracy_report(400, (30.0, 32.0)))
 
 
 # ----------------------------------------------------------------------------- bench pieces
