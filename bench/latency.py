@@ -592,10 +592,13 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         body = result_to_dict(result, classes)
         return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
 
+    def pipeline_of(d: Detector) -> Callable[[int], bytes]:
+        return lambda k: end_to_end(k, d)
+
     e2e: dict[str, Callable[[int], object]] = {}
     for name, path in models.items():
         d = detector if path == args.model else Detector(path, RuntimeOptions(**args.runtime))
-        e2e[name] = lambda k, d=d: end_to_end(k, d)
+        e2e[name] = pipeline_of(d)
     stages["in_process_total"] = time_round_robin(e2e, repeats)
 
     # --- HTTP: the service as configured (its own thread plan and ORT settings)
