@@ -8,10 +8,11 @@
    one ReLU, one block-diagonal 1x1 conv and a Split back into the branch outputs, so the
    runtime does one large GEMM instead of eleven thin ones. Exact up to summation order.
 2. ``quantize_int8``: static QDQ quantization (uint8 activations, int8 per-channel weights),
-   activation ranges calibrated on letterboxed rendered train frames. The last 1x1 conv of
-   the heads, the activations and the in-graph peak extraction stay fp32: depth, sizes and
-   offsets are regressions whose 8-bit steps would be visible in the 3D boxes, and a
-   quantised heatmap would make ties for the 3x3 max-pool.
+   activation ranges calibrated on letterboxed rendered train frames, of the fused graph.
+   The heads' last layer reads int8 but writes float (an integer GEMM with float output),
+   and the activations and the in-graph peak extraction after it stay fp32: depth, sizes
+   and offsets are regressions whose 8-bit output steps would be visible in the 3D boxes,
+   and a quantised heatmap would make ties for the 3x3 max-pool.
 
 Both outputs keep the input's names, metadata and layout, so ``OnnxModel`` loads them like
 the fp32 export. Whether int8 is good enough is decided by ``bench.accuracy`` (docs/performance.md).
@@ -103,10 +104,14 @@ def find_head_chains(graph: onnx.GraphProto) -> list[HeadChain]:
     return best if len(best) >= 2 else []
 
 
-def fuse_heads(model: onnx.ModelProto) -> onnx.ModelProto:
+def fuse_heads(model: onnx.ModelProto, pointwise_as_matmul: bool = False) -> onnx.ModelProto:
     """A copy of ``model`` with its branch heads fused (see the module docstring).
 
-    Raises ``ValueError`` when the graph has no group of at least two head chains."""
+    ``pointwise_as_matmul`` writes the block-diagonal 1x1 conv as a MatMul over channels-last
+    pixels (Transpose, MatMul, Add, Transpose): the int8 graph then runs it as an integer GEMM
+    with float output straight on the quantised ReLU output, with no dequantised copy and no
+    layout reorder of the 352-channel map. Raises ``ValueError`` when the graph has no group
+    of at least two head chains."""
     fused = onnx.ModelProto()
     fused.CopyFrom(model)
     graph = fused.graph
@@ -144,10 +149,55 @@ def fuse_heads(model: onnx.ModelProto) -> onnx.ModelProto:
     new_inits = [
         numpy_helper.from_array(w3, names["w3"]),
         numpy_helper.from_array(b3, names["b3"]),
-        numpy_helper.from_array(w1, names["w1"]),
-        numpy_helper.from_array(b1, names["b1"]),
         numpy_helper.from_array(np.array(outs, dtype=np.int64), names["split"]),
     ]
+    if pointwise_as_matmul:
+        new_inits += [
+            numpy_helper.from_array(np.ascontiguousarray(w1[:, :, 0, 0].T), names["w1"]),
+            numpy_helper.from_array(b1, names["b1"]),
+        ]
+        pointwise = [
+            helper.make_node(
+                "Transpose",
+                [f"{prefix}/relu_output"],
+                [f"{prefix}/relu_nhwc"],
+                name=f"{prefix}/to_nhwc",
+                perm=[0, 2, 3, 1],
+            ),
+            helper.make_node(
+                "MatMul",
+                [f"{prefix}/relu_nhwc", names["w1"]],
+                [f"{prefix}/last_matmul"],
+                name=f"{prefix}/last",
+            ),
+            helper.make_node(
+                "Add",
+                [f"{prefix}/last_matmul", names["b1"]],
+                [f"{prefix}/last_nhwc"],
+                name=f"{prefix}/last_bias",
+            ),
+            helper.make_node(
+                "Transpose",
+                [f"{prefix}/last_nhwc"],
+                [f"{prefix}/last_output"],
+                name=f"{prefix}/to_nchw",
+                perm=[0, 3, 1, 2],
+            ),
+        ]
+    else:
+        new_inits += [
+            numpy_helper.from_array(w1, names["w1"]),
+            numpy_helper.from_array(b1, names["b1"]),
+        ]
+        pointwise = [
+            helper.make_node(
+                "Conv",
+                [f"{prefix}/relu_output", names["w1"], names["b1"]],
+                [f"{prefix}/last_output"],
+                name=f"{prefix}/last",
+                kernel_shape=[1, 1],
+            )
+        ]
     conv_attrs = _attrs(chains[0].conv)
     new_nodes = [
         helper.make_node(
@@ -160,13 +210,7 @@ def fuse_heads(model: onnx.ModelProto) -> onnx.ModelProto:
         helper.make_node(
             "Relu", [f"{prefix}/conv_output"], [f"{prefix}/relu_output"], name=f"{prefix}/relu"
         ),
-        helper.make_node(
-            "Conv",
-            [f"{prefix}/relu_output", names["w1"], names["b1"]],
-            [f"{prefix}/last_output"],
-            name=f"{prefix}/last",
-            kernel_shape=[1, 1],
-        ),
+        *pointwise,
         helper.make_node(
             "Split",
             [f"{prefix}/last_output", names["split"]],
@@ -200,11 +244,8 @@ def fuse_heads(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 def final_head_convs(model: onnx.ModelProto) -> list[str]:
-    """Names of the convs whose outputs are the branch regressions (kept fp32 in int8)."""
-    chains = find_head_chains(model.graph)
-    if chains:
-        return [c.last.name for c in chains]
-    return [n.name for n in model.graph.node if n.name.startswith("/heads_fused/last")]
+    """Names of the unfused heads' last convs (their outputs are the branch regressions)."""
+    return [c.last.name for c in find_head_chains(model.graph)]
 
 
 def calibration_batches(
@@ -225,8 +266,13 @@ def quantize_int8(
     out_path: str | Path,
     image_paths: Sequence[Path],
     calibrate_method: str = "minmax",
+    fuse: bool = True,
 ) -> None:
-    """Static QDQ int8 of ``fp32_path`` (fused or not), calibrated on ``image_paths``."""
+    """Static QDQ int8 of the fp32 export ``fp32_path``, calibrated on ``image_paths``.
+
+    With ``fuse`` the heads are fused first and their block-diagonal 1x1 becomes an integer
+    GEMM with float output (``fuse_heads(pointwise_as_matmul=True)``); without, each head's
+    last conv stays fp32. Either way nothing after the heads' last layer is quantised."""
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -254,23 +300,35 @@ def quantize_int8(
         "entropy": CalibrationMethod.Entropy,
         "percentile": CalibrationMethod.Percentile,
     }
+    extra: dict[str, Any] = {"CalibMovingAverage": False, "CalibTensorRangeSymmetric": False}
+    op_types = ["Conv", "Relu", "Add", "Resize"]
     with tempfile.TemporaryDirectory() as tmp:
+        graph = Path(tmp) / "graph.onnx"
         prepared = Path(tmp) / "prepared.onnx"
-        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
-        exclude = final_head_convs(onnx.load(str(prepared)))
+        if fuse:
+            onnx.save(fuse_heads(source, pointwise_as_matmul=True), str(graph))
+            # MatMul (+ Add, which the pre-processing folds into a Gemm) reads the uint8
+            # ReLU output and int8 weights but its float output is never re-quantised
+            op_types += ["MatMul", "Gemm"]
+            extra["OpTypesToExcludeOutputQuantization"] = ["MatMul", "Gemm"]
+            exclude = ["/heads_fused/last_bias"]
+        else:
+            onnx.save(source, str(graph))
+            exclude = final_head_convs(source)
+        quant_pre_process(str(graph), str(prepared), skip_symbolic_shape=True)
         quantize_static(
             str(prepared),
             str(out_path),
             Reader(),
             quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=["Conv", "Relu", "Add", "Resize"],
+            op_types_to_quantize=op_types,
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             nodes_to_exclude=exclude,
             calibrate_method=methods[calibrate_method],
             calibration_providers=["CPUExecutionProvider"],
-            extra_options={"CalibMovingAverage": False, "CalibTensorRangeSymmetric": False},
+            extra_options=extra,
         )
     quantized = onnx.load(str(out_path))
     del quantized.metadata_props[:]
@@ -345,6 +403,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out-fused", default=None, help="write the fused fp32 model here")
     parser.add_argument("--out-int8", default=None, help="write the int8 model here")
     parser.add_argument(
+        "--no-fuse", action="store_true", help="int8 without fusing the heads (slower)"
+    )
+    parser.add_argument(
         "--verdict",
         nargs=2,
         metavar=("FP32_JSON", "INT8_JSON"),
@@ -367,10 +428,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--out-int8 needs --data (calibration frames)")
 
     reference = OnnxModel(args.model)
-    source = args.model
     if args.out_fused:
         onnx.save(fuse_heads(onnx.load(args.model)), args.out_fused)
-        source = args.out_fused
     check: list[NDArray[np.uint8]] = []
     if args.data:
         size = (reference.layout.input_width, reference.layout.input_height)
@@ -384,7 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"wrote {args.out_fused}; worst relative error vs fp32 {max(err.values()):.1e}")
     if args.out_int8:
         images = split_images(Path(args.data), args.split, args.frames)
-        quantize_int8(source, args.out_int8, images, args.method)
+        quantize_int8(args.model, args.out_int8, images, args.method, fuse=not args.no_fuse)
         err = output_agreement(reference, OnnxModel(args.out_int8), check)
         print(f"wrote {args.out_int8} ({len(images)} calibration frames, {args.method})")
         for name, value in err.items():

@@ -27,7 +27,6 @@ from bench.latency import (  # noqa: E402
 from bench.quantize import (  # noqa: E402
     accuracy_verdict,
     calibration_batches,
-    final_head_convs,
     find_head_chains,
     fuse_heads,
     output_agreement,
@@ -153,10 +152,22 @@ def test_fuse_heads_refuses_a_graph_without_a_group_of_heads():
 # ----------------------------------------------------------------------------- int8
 
 
-def test_int8_keeps_metadata_regressions_and_peaks_in_float(tiny_model, scene_images, tmp_path):
-    fused_path, int8_path = tmp_path / "fused.onnx", tmp_path / "int8.onnx"
-    onnx.save(fuse_heads(onnx.load(str(tiny_model))), str(fused_path))
-    quantize_int8(fused_path, int8_path, scene_images)
+def _upstream(proto: onnx.ModelProto, tensor: str, stop: set[str]) -> list[onnx.NodeProto]:
+    """Nodes from the producer of ``tensor`` back to the first node of a ``stop`` type."""
+    producers = {o: n for n in proto.graph.node for o in n.output}
+    path, node = [], producers.get(tensor)
+    while node is not None:
+        path.append(node)
+        if node.op_type in stop:
+            break
+        node = producers.get(node.input[0])
+    return path
+
+
+@pytest.mark.parametrize("fuse", [True, False], ids=["fused", "unfused"])
+def test_int8_quantises_the_convs_but_not_the_regressions(tiny_model, scene_images, tmp_path, fuse):
+    int8_path = tmp_path / "int8.onnx"
+    quantize_int8(tiny_model, int8_path, scene_images, fuse=fuse)
     model = OnnxModel(int8_path)  # loads and validates as a MonoPair model
     proto = onnx.load(str(int8_path))
     meta = {p.key: p.value for p in proto.metadata_props}
@@ -165,18 +176,27 @@ def test_int8_keeps_metadata_regressions_and_peaks_in_float(tiny_model, scene_im
 
     producers = {o: n for n in proto.graph.node for o in n.output}
     inits = {i.name: i for i in proto.graph.initializer}
-    # the conv producing the branch regressions reads float weights, not a DequantizeLinear
-    for name in final_head_convs(onnx.load(str(fused_path))):
-        node = next(n for n in proto.graph.node if n.name == name)
-        assert node.input[1] in inits and inits[node.input[1]].data_type == TensorProto.FLOAT
     # the 3x3 convs are quantised: their weights come through DequantizeLinear of int8
     dq_convs = [
         n
         for n in proto.graph.node
         if n.op_type == "Conv" and producers.get(n.input[1], n).op_type == "DequantizeLinear"
     ]
-    assert len(dq_convs) >= 10
-    # nothing quantises the heatmap before the max-pool peak extraction
+    assert len(dq_convs) >= (16 if fuse else 26)
+    # each branch output is computed in float from the heads' last layer on: no
+    # QuantizeLinear between that layer and the output (heatmap -> max-pool included)
+    last = {"MatMul", "Gemm", "Conv"}
+    for branch in model.layout.branches:
+        path = _upstream(proto, branch.name, last)
+        assert path and path[-1].op_type in last, branch.name
+        assert not [n for n in path if n.op_type == "QuantizeLinear"], branch.name
+        layer = path[-1]
+        if fuse:  # an integer GEMM: int8 data and weights in, float out
+            assert layer.op_type in ("MatMul", "Gemm")
+            assert producers[layer.input[0]].op_type == "DequantizeLinear"
+            assert producers[layer.input[1]].op_type == "DequantizeLinear"
+        else:  # the last conv of each head stays fp32
+            assert inits[layer.input[1]].data_type == TensorProto.FLOAT
     assert not [
         n for n in proto.graph.node if n.op_type == "QuantizeLinear" and "heatmap" in n.input
     ]
