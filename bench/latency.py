@@ -72,6 +72,7 @@ ORT_DEFAULT = "ORT default SessionOptions"
 ORT_FUSED = "ORT tuned, fused heads fp32"
 ORT_INT8 = "ORT tuned, fused heads int8 QDQ"
 TORCH_EAGER = "PyTorch eager fp32"
+TORCH_BF16 = "PyTorch eager bf16 autocast (oneDNN, AMX)"
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -202,9 +203,12 @@ def conv_flops(model: onnx.ModelProto) -> int:
     return 2 * macs
 
 
-def torch_eager(checkpoint: Path | None, onnx_network: str) -> tuple[Callable, str]:
+def torch_eager(
+    checkpoint: Path | None, onnx_network: str
+) -> tuple[Callable[[NDArray[np.uint8], bool], list[NDArray]], str]:
     """PyTorch eager of the exported graph's module (normalise, network, activations, peaks):
-    the checkpoint's weights when it exists, else an untrained network of the same config."""
+    the checkpoint's weights when it exists, else an untrained network of the same config.
+    The returned ``run(batch, bf16)`` runs fp32, or under bf16 CPU autocast."""
     import torch
 
     from models.export import DeployModel
@@ -212,6 +216,9 @@ def torch_eager(checkpoint: Path | None, onnx_network: str) -> tuple[Callable, s
     from models.train import load_network
 
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0))))
+    # Trained weights make denormal activations; without flush-to-zero oneDNN's fp32 eager
+    # runs ~20x slower on them (docs/performance.md), which is not the comparison we want.
+    torch.set_flush_denormal(True)
     if checkpoint is not None and checkpoint.is_file():
         net, _ = load_network(checkpoint)
         source = str(checkpoint)
@@ -220,9 +227,12 @@ def torch_eager(checkpoint: Path | None, onnx_network: str) -> tuple[Callable, s
         source = "untrained network (no checkpoint)"
     model = DeployModel(net.eval()).eval()
 
-    def run(batch: NDArray[np.uint8]) -> list[NDArray]:
-        with torch.inference_mode():
-            return [t.numpy() for t in model(torch.from_numpy(batch))]
+    def run(batch: NDArray[np.uint8], bf16: bool = False) -> list[NDArray]:
+        with (
+            torch.inference_mode(),
+            torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16),
+        ):
+            return [t.float().numpy() for t in model(torch.from_numpy(batch))]
 
     return run, source
 
@@ -465,11 +475,14 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         else:
             time.sleep(0.5)
             inference |= time_round_robin(
-                {TORCH_EAGER: lambda k: eager(batches[k % len(batches)])},
+                {
+                    TORCH_EAGER: lambda k: eager(batches[k % len(batches)], False),
+                    TORCH_BF16: lambda k: eager(batches[k % len(batches)], True),
+                },
                 repeats,
                 warmup=3,
             )
-            want = eager(batches[0])
+            want = eager(batches[0], False)
             got = detector.model.run(batches[0])
             diff = max(
                 float(np.max(np.abs(got[n].astype(np.float64) - w)))
