@@ -350,13 +350,13 @@ def bench_http(
 
         burst = max(4, requests // 2)
 
+        burst_status: list[int] = []
+
         def stream(offset: int) -> None:
-            nonlocal errors
             c = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
             for k in range(burst):
                 body, ctype = bodies[(k + offset) % len(bodies)]
-                status, _ = _post(c, body, ctype)
-                errors += status not in (200, 503)
+                burst_status.append(_post(c, body, ctype)[0])  # list.append is atomic
             c.close()
 
         threads = [threading.Thread(target=stream, args=(i,)) for i in range(4)]
@@ -365,6 +365,7 @@ def bench_http(
         for t in threads:
             t.join()
         _, peak = _rss_mb(proc.pid)
+        errors += sum(status not in (200, 503) for status in burst_status)
         return HttpResult(
             summarize(round_trip),
             summarize(server_total),
@@ -617,12 +618,15 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     # --- HTTP: the service as configured (its own thread plan and ORT settings)
     report["http"] = {}
     if not args.no_http:
-        http_models = {ORT_TUNED: str(args.model)}
+        spin = {"MONOPAIR_ALLOW_SPINNING": "true"}
+        runs = [("fp32 export, service defaults", str(args.model), {})]
+        runs.append(("fp32 export, MONOPAIR_ALLOW_SPINNING=true", str(args.model), spin))
         if args.int8:
-            http_models[ORT_INT8] = str(args.int8)
-        for name, path in http_models.items():
-            result = bench_http(path, frames, args.http_requests)
-            report["http"][name] = result.__dict__
+            runs.append(("int8, service defaults", str(args.int8), {}))
+            runs.append(("int8, MONOPAIR_ALLOW_SPINNING=true", str(args.int8), spin))
+        for name, path, env in runs:
+            result = bench_http(path, frames, args.http_requests, env)
+            report["http"][name] = result.__dict__ | {"env": env}
     tmp.cleanup()
     return report
 
