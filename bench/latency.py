@@ -619,7 +619,9 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     report["http"] = {}
     if not args.no_http:
         spin = {"MONOPAIR_ALLOW_SPINNING": "true"}
-        runs = [("fp32 export, service defaults", str(args.model), {})]
+        runs: list[tuple[str, str, dict[str, str]]] = [
+            ("fp32 export, service defaults", str(args.model), {})
+        ]
         runs.append(("fp32 export, MONOPAIR_ALLOW_SPINNING=true", str(args.model), spin))
         if args.int8:
             runs.append(("int8, service defaults", str(args.int8), {}))
