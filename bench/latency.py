@@ -384,6 +384,38 @@ def bench_http(
             proc.wait()
 
 
+# ----------------------------------------------------------------------------- ORT options
+
+SWEEP: dict[str, dict[str, Any]] = {
+    "2 threads, spinning (ORT's default behaviour)": {"intra_op_threads": 2},
+    "2 threads, no spinning (service default)": {"intra_op_threads": 2, "allow_spinning": False},
+    "2 threads, spinning, stop after each run": {
+        "intra_op_threads": 2,
+        "stop_spinning_after_run": True,
+    },
+    "2 threads, spinning, dynamic block base 4": {"intra_op_threads": 2, "dynamic_block_base": 4},
+    "2 threads, spinning, no denormal flush": {"intra_op_threads": 2, "denormal_as_zero": False},
+    "1 thread": {"intra_op_threads": 1},
+}
+
+
+def sweep_runtime(
+    paths: dict[str, str], batches: Sequence[NDArray[np.uint8]], repeats: int
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Inference time of each model under each ``SWEEP`` setting, settings interleaved."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for model_name, path in paths.items():
+        sessions = {name: OnnxModel(path, RuntimeOptions(**opts)) for name, opts in SWEEP.items()}
+
+        def runner(m: OnnxModel) -> Callable[[int], object]:
+            return lambda k: m.run(batches[k % len(batches)])
+
+        out[model_name] = time_round_robin(
+            {name: runner(m) for name, m in sessions.items()}, repeats, warmup=3
+        )
+    return out
+
+
 # ----------------------------------------------------------------------------- the run
 
 
@@ -512,6 +544,11 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             name: flops / (s["median"] * 1e6) for name, s in inference.items() if s["n"]
         },
     }
+
+    if not args.no_sweep:
+        report["runtime_sweep"] = sweep_runtime(
+            {k: v for k, v in models.items() if k != ORT_FUSED}, batches, max(20, repeats // 2)
+        )
 
     # --- head decode, on this model's outputs for the frames
     outputs = [detector.model.run(b) for b in batches]
@@ -710,6 +747,20 @@ def markdown(report: dict[str, Any]) -> str:
             f"| {name} | {_ms(s)} | {g:.0f} | {100 * g / PEAK_GFLOPS['fp32']:.0f}% "
             f"| {100 * g / PEAK_GFLOPS['bf16']:.0f}% |"
         )
+    if "runtime_sweep" in report:
+        sweep = report["runtime_sweep"]
+        names = list(sweep)
+        lines += [
+            "",
+            "| ORT session options | "
+            + " | ".join(f"{n}: median / p99 (ms)" for n in names)
+            + " |",
+            "|---|" + "---|" * len(names),
+        ]
+        for setting in SWEEP:
+            lines.append(
+                f"| {setting} | " + " | ".join(_ms(sweep[n][setting]) for n in names) + " |"
+            )
     if "model_load" in report:
         lines += ["", "| session create (ms, median of 3) | |", "|---|---|"]
         lines += [f"| {k} | {v:.0f} |" for k, v in report["model_load"].items()]
@@ -752,6 +803,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-http", action="store_true")
     parser.add_argument("--no-torch", action="store_true")
     parser.add_argument("--no-fuse", action="store_true", help="skip the fused-heads variant")
+    parser.add_argument("--no-sweep", action="store_true", help="skip the ORT options sweep")
     parser.add_argument(
         "--runtime",
         type=json.loads,
