@@ -14,6 +14,13 @@ from models.runtime import ModelError, OnnxModel
 pytest.importorskip("torch")
 
 
+def train_smoke(data, run, epochs: int, *extra: str) -> int:
+    from monopair.cli import main
+
+    args = ["train", "--config", "configs/smoke.json", "--data", str(data), "--out", str(run)]
+    return main([*args, "--epochs", str(epochs), *extra])
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     """Render a few procedural frames, train the smoke config on them, export."""
@@ -38,22 +45,7 @@ def smoke_run(tmp_path_factory):
         )
         == 0
     )
-    assert (
-        main(
-            [
-                "train",
-                "--config",
-                "configs/smoke.json",
-                "--data",
-                str(data),
-                "--out",
-                str(run),
-                "--epochs",
-                "2",
-            ]
-        )
-        == 0
-    )
+    assert train_smoke(data, run, 2) == 0
     assert main(["export", str(run / "last.pt"), str(model)]) == 0
     return run, model
 
@@ -71,28 +63,11 @@ def test_training_logs_and_checkpoints(smoke_run):
 
 
 def test_resume_continues_from_the_last_epoch(smoke_run, tmp_path):
-    from monopair.cli import main
 
     run, _ = smoke_run
     before = len((run / "log.csv").read_text().splitlines())
     data = run.parent / "data"
-    assert (
-        main(
-            [
-                "train",
-                "--config",
-                "configs/smoke.json",
-                "--data",
-                str(data),
-                "--out",
-                str(run),
-                "--epochs",
-                "3",
-                "--resume",
-            ]
-        )
-        == 0
-    )
+    assert train_smoke(data, run, 3, "--resume") == 0
     after = (run / "log.csv").read_text().splitlines()
     assert len(after) > before
     assert {row.split(",")[0] for row in after[before:]} == {"2"}  # only epoch index 2 was trained
