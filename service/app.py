@@ -5,6 +5,7 @@ the event loop."""
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures as cf
 import json
 import logging
 import time
@@ -63,7 +64,11 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
-        loading = asyncio.create_task(asyncio.to_thread(predictor.load))
+        # A thread of its own, gone after the load: ORT's denormal-as-zero option changes the
+        # floating-point mode of the thread that creates a session, which no pooled thread keeps.
+        loader = cf.ThreadPoolExecutor(1, thread_name_prefix="monopair-loader")
+        loading = asyncio.get_running_loop().run_in_executor(loader, predictor.load)
+        loader.shutdown(wait=False)
         try:
             yield
         finally:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import base64
 import concurrent.futures as cf
 import contextlib
+import ctypes
+import ctypes.util
 import json
 import logging
 import os
@@ -72,8 +74,14 @@ def model_path() -> Path:
 
 @pytest.fixture(scope="session")
 def library(model_path: Path) -> Detector:
-    """The library call the service must agree with (same thread settings as the servers)."""
-    return Detector(model_path, RuntimeOptions(intra_op_threads=1, allow_spinning=False))
+    """The library call the service must agree with (same thread settings as the servers).
+
+    Created on a throwaway thread, as the service does: ORT's denormal-as-zero option sets
+    flush-to-zero on the creating thread, which would change float maths (and hypothesis)
+    in the test process's main thread."""
+    options = RuntimeOptions(intra_op_threads=1, allow_spinning=False)
+    with cf.ThreadPoolExecutor(1) as loader:
+        return loader.submit(Detector, model_path, options).result()
 
 
 def street_frame(seed: int = 0, size: tuple[int, int] = (1242, 375)) -> np.ndarray:
@@ -880,6 +888,21 @@ def test_subprocess_server_memory_flat_and_graceful_shutdown(
 FUZZ_BUDGET_S = 25.0
 
 
+@contextlib.contextmanager
+def default_float_environment() -> Iterator[None]:
+    """The default IEEE float mode for a while: an ORT session created on this thread (by
+    any earlier test) with denormal-as-zero leaves flush-to-zero on, and hypothesis refuses
+    to generate floats then. The caller's mode is restored afterwards."""
+    libm = ctypes.CDLL(ctypes.util.find_library("m"))
+    saved = ctypes.create_string_buffer(64)  # a glibc fenv_t is 32 bytes
+    assert libm.fegetenv(saved) == 0
+    assert libm.fesetenv(ctypes.c_void_p(-1)) == 0  # FE_DFL_ENV
+    try:
+        yield
+    finally:
+        libm.fesetenv(saved)
+
+
 def test_openapi_fuzzing_finds_no_500(server: LiveServer) -> None:
     """schemathesis against the app's own OpenAPI: positive and negative data, time-bounded."""
     schemathesis = pytest.importorskip("schemathesis")
@@ -920,7 +943,8 @@ def test_openapi_fuzzing_finds_no_500(server: LiveServer) -> None:
                     if status >= 400:
                         assert response.json()["error"]["status"] == status, response.text
 
-                fuzz()
+                with default_float_environment():
+                    fuzz()
     assert not failures, failures[:3]
     assert calls["n"] > 50
     assert httpx.get(server.url + "/readyz").status_code == 200
