@@ -134,7 +134,7 @@ def _gallery(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", default=None, help="KITTI-layout root (default: the rendered set)")
     p.add_argument("--split", default="val", help="ImageSets name or file")
-    p.add_argument("--count", type=int, default=4, help="frames to pick from the split")
+    p.add_argument("--count", type=int, default=6, help="frames to pick from the split")
     p.add_argument("--frames", default=None, help="comma-separated frame ids instead")
     p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
     p.add_argument("--score-threshold", type=float, default=0.3)

@@ -225,6 +225,11 @@ def gallery_markdown(
         "  least 3 objects and a pair), not by the model's results.",
         f"- Regenerate: `{command}`",
         "",
+        "The depth columns compare the two halves on the few objects of each frame matched to",
+        "the ground truth (same class, 2D IoU >= 0.5, the same objects for both): an",
+        "illustration of what refinement does on these frames, not an evaluation (that is",
+        "`monopair eval`).",
+        "",
         "| frame | GT objects | detections | pairs | refined | matched (2D IoU >= 0.5) "
         "| mean abs depth error off (m) | on (m) | pair solve (ms) | render (ms) |",
         "|---|---|---|---|---|---|---|---|---|---|",
