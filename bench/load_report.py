@@ -55,6 +55,7 @@ from monopair.loadtest import (  # noqa: E402
 from service.settings import ServiceSettings  # noqa: E402
 
 LEVELS = (1, 2, 4, 8, 16)
+BACKGROUND_LIMIT = 0.10  # other processes' CPU share past which a run is marked skewed
 COMPARE_LEVELS = (1, 2, 4, 8)  # enough to saturate any plan of 2 CPUs
 STAGES = (
     "upload_read",
@@ -125,6 +126,46 @@ class RssSampler:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._thread.join()
+
+
+def _cpu_ticks() -> tuple[int, int]:
+    """(busy, total) clock ticks of all CPUs since boot, from /proc/stat."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    idle = fields[3] + fields[4]  # idle + iowait
+    total = sum(fields[:8])  # user .. steal (guest time is already in user)
+    return total - idle, total
+
+
+def _process_ticks(pid: int) -> int:
+    """utime + stime of a process (all its threads), in clock ticks."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return int(fields[11]) + int(fields[12])
+
+
+class BackgroundCpu:
+    """Share of all cores used by *other* processes while the block runs: what skews a
+    measurement on shared cores (a training run, a test suite)."""
+
+    def __init__(self, *pids: int) -> None:
+        self.pids = pids
+        self.share = 0.0  # other processes' ticks / all ticks of all CPUs
+        self.own_share = 0.0  # the listed processes' ticks / all ticks
+
+    def _own(self) -> int:
+        return sum(_process_ticks(pid) for pid in self.pids)
+
+    def __enter__(self) -> BackgroundCpu:
+        self._busy, self._total = _cpu_ticks()
+        self._own0 = self._own()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        busy, total = _cpu_ticks()
+        own = self._own() - self._own0
+        elapsed = max(1, total - self._total)
+        self.own_share = round(own / elapsed, 3)
+        self.share = round(max(0.0, ((busy - self._busy) - own) / elapsed), 3)
 
 
 # ----------------------------------------------------------------------------- ORT alone
@@ -216,16 +257,28 @@ def measure_plan(
         client_timeout = settings["request_timeout_s"] + 5.0  # so a timeout is past the deadline
         frame = synthetic_frame()
         print(f"server {base}: {runtime}", file=sys.stderr)
-        single = asyncio.run(
-            run_load(base, frame, LoadConfig((1,), args.single, 120.0, None, client_timeout, 5))
-        )[0]
+        background: dict[str, float] = {}
+        pids = (proc.pid, os.getpid())
+        with BackgroundCpu(*pids) as cpu:
+            single = asyncio.run(
+                run_load(base, frame, LoadConfig((1,), args.single, 120.0, None, client_timeout, 5))
+            )[0]
+        background["single"] = cpu.share
         print(f"  single stream: {single.latency_ms}", file=sys.stderr)
-        results = asyncio.run(
-            run_load(base, frame, LoadConfig(levels, args.requests, 90.0, None, client_timeout, 2))
-        )
+        with BackgroundCpu(*pids) as cpu:
+            results = asyncio.run(
+                run_load(
+                    base, frame, LoadConfig(levels, args.requests, 90.0, None, client_timeout, 2)
+                )
+            )
+        background["levels"] = cpu.share
         for lv in results:
             print(f"  c={lv.concurrency}: {lv.throughput_rps} rps {lv.latency_ms}", file=sys.stderr)
-        alone = ort_alone(model, runtime["workers"], runtime["intra_op_threads"], args.ort_seconds)
+        with BackgroundCpu(*pids) as cpu:
+            alone = ort_alone(
+                model, runtime["workers"], runtime["intra_op_threads"], args.ort_seconds
+            )
+        background["ort_alone"] = cpu.share
         print(f"  ORT alone: {alone}", file=sys.stderr)
         saturation = max(lv.throughput_rps for lv in results)
         out = {
@@ -235,13 +288,16 @@ def measure_plan(
             "levels": [asdict(lv) for lv in results],
             "ort_alone": alone,
             "saturation_rps": saturation,
+            "background_cpu": background,
         }
         if with_overload:
             rate = 4.0 * saturation
             rss_before = rss_mb(proc.pid)
-            over, rss = asyncio.run(
-                overload(base, proc.pid, rate, args.overload, client_timeout, args.overload_cap)
-            )
+            with BackgroundCpu(*pids) as cpu:
+                over, rss = asyncio.run(
+                    overload(base, proc.pid, rate, args.overload, client_timeout, args.overload_cap)
+                )
+            background["overload"] = cpu.share
             print(f"  overload: {over.status_counts}", file=sys.stderr)
             out["overload"] = {
                 "rate_rps": round(rate, 2),
@@ -250,6 +306,7 @@ def measure_plan(
                 "rss_before_mb": round(rss_before, 1),
                 "rss_after_mb": round(rss_after_mb(proc.pid), 1),
             }
+        print(f"  other processes' share of the CPUs: {background}", file=sys.stderr)
     finally:
         proc.terminate()
         proc.wait(timeout=60)
@@ -302,6 +359,7 @@ def _plan_row(measured: dict) -> dict:
         "ort_alone_rps": measured["ort_alone"]["throughput_rps"],
         "ort_alone_ms": measured["ort_alone"]["mean_ms"],
         "server_inference_ms": measured["single"]["server_stages"]["inference"]["mean_ms"],
+        "background_cpu": max(measured.get("background_cpu", {}).values(), default=0.0),
     }
 
 
@@ -378,11 +436,18 @@ def _caveats(report: dict) -> list[str]:
         notes.append(f"measured with `{report['model']['path']}`, not the embedded default model")
     if report.get("quick"):
         notes.append("`--quick` counts: percentiles of a few dozen requests")
+    background = report.get("background_cpu", {})
+    if background and max(background.values()) > BACKGROUND_LIMIT:
+        busiest = max(background, key=background.__getitem__)
+        notes.append(
+            f"other processes used up to {100 * background[busiest]:.0f}% of the cores "
+            f"(during {busiest}), so the numbers are skewed"
+        )
     if not notes:
         return []
     return [
         "> **Provisional**: " + "; ".join(notes) + ". Regenerate with "
-        "`python bench/load_report.py` once the default model is in place.",
+        "`python bench/load_report.py` with the default model on quiet cores.",
         "",
     ]
 
@@ -396,8 +461,13 @@ def render_markdown(report: dict, image_rel: str) -> str:
         f"Generated {report['generated']} by `{report['command']}` (the one command that "
         "regenerates this page and the plot). Machine: "
         f"{m['cpu']}, {m['cores']} cores, Python {m['python']}; load average at start "
-        f"{', '.join(str(x) for x in m['load_average_at_start'])} "
-        "(the cores are shared: a training run or a test suite skews every number below).",
+        f"{', '.join(str(x) for x in m['load_average_at_start'])}; other processes' share of "
+        "the cores during each phase: "
+        + (
+            ", ".join(f"{k} {100 * v:.0f}%" for k, v in report.get("background_cpu", {}).items())
+            or "not measured"
+        )
+        + " (the cores are shared: a training run or a test suite skews every number below).",
         "",
         f"Model `{report['model']['path']}` (sha256 `{(report['model']['sha256'] or '')[:12]}`), "
         f"server defaults: {s['workers']} worker x {s['intra_op_threads']} ORT threads on "
@@ -468,8 +538,8 @@ def render_markdown(report: dict, image_rel: str) -> str:
         "",
         "| workers x ORT threads | single p50 ms | p99 at 2 ms | p99 at 2 / single p50 | "
         "saturation req/s | ORT alone inf/s | saturation / ORT alone | "
-        "server inference ms (single) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "server inference ms (single) | others' CPU, max |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in report["plans"]:
         ratio = (row["c2_p99_ms"] or float("nan")) / (row["single_p50_ms"] or float("nan"))
@@ -478,7 +548,7 @@ def render_markdown(report: dict, image_rel: str) -> str:
             f"{_ms(row['c2_p99_ms'])} | {ratio:.2f} | {row['saturation_rps']:.2f} | "
             f"{row['ort_alone_rps']:.2f} | "
             f"{100 * row['saturation_rps'] / row['ort_alone_rps']:.0f}% | "
-            f"{row['server_inference_ms']:.1f} |"
+            f"{row['server_inference_ms']:.1f} | {100 * row.get('background_cpu', 0.0):.0f}% |"
         )
     lines += [""]
     over = report["overload"]

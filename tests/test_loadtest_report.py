@@ -68,6 +68,7 @@ def _report() -> dict:
         "levels": levels,
         "ort_alone": {"workers": 1, "intra_op_threads": 2, "throughput_rps": 25.0, "mean_ms": 40.0},
         "saturation_rps": 23.0,
+        "background_cpu": {"single": 0.01, "levels": 0.02, "ort_alone": 0.0, "overload": 0.03},
         "overload": {
             "rate_rps": 92.0,
             "level": over,
@@ -137,3 +138,25 @@ def test_provisional_banner_for_another_model() -> None:
     page = load_report.render_markdown(report, "img/load.png")
     assert "> **Provisional**: measured with `monopair_lite.onnx`, not the embedded" in page
     assert "`--quick` counts" in page
+
+
+def test_busy_cores_mark_the_page_skewed() -> None:
+    report = _report()
+    assert "Provisional" not in load_report.render_markdown(report, "img/load.png")
+    report["background_cpu"]["levels"] = 0.45  # a training run took the cores meanwhile
+    page = load_report.render_markdown(report, "img/load.png")
+    assert "other processes used up to 45% of the cores (during levels)" in page
+    assert "levels 45%" in page
+
+
+def test_background_cpu_counts_other_processes_only() -> None:
+    import os
+    import time
+
+    with load_report.BackgroundCpu() as everyone, load_report.BackgroundCpu(os.getpid()) as others:
+        stop = time.process_time() + 0.3
+        while time.process_time() < stop:  # this process busy
+            pass
+    assert others.own_share > 0.05  # the spin was seen as ours...
+    # ...and left out of the background share, and only it
+    assert everyone.share - others.share == pytest.approx(others.own_share, abs=0.03)
