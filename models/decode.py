@@ -30,6 +30,9 @@ class DecodeConfig:
     # length than the training camera (objects of the same size look fx-proportionally big).
     focal_correction: bool = False
     training_focal: float = 0.0  # fx of the training camera in *input* pixels; from metadata
+    # Only detections at least this confident take part in pairs (and so in the refinement);
+    # low-score detections (kept for recall) would otherwise pull real objects around.
+    pair_score_threshold: float = 0.0
 
 
 def find_peaks(heatmap: NDArray[np.float32], k: int) -> tuple[NDArray, NDArray]:
@@ -126,7 +129,11 @@ def decode(
         sigma_location=np.full((len(sel), 3), np.nan),
         refined=np.zeros(len(sel), dtype=bool),
     )
-    return detections, decode_pairs(outputs, layout, center_2d_feat[sel], detections.cls)
+    members = np.flatnonzero(detections.score >= config.pair_score_threshold)
+    pairs = decode_pairs(outputs, layout, center_2d_feat[sel][members], detections.cls[members])
+    return detections, PairConstraints(
+        members[pairs.i], members[pairs.j], pairs.distance, pairs.sigma
+    )
 
 
 def decode_pairs(

@@ -33,6 +33,7 @@ class PipelineOptions:
     # Scale depth by fx_caller / fx_train when the camera's focal length (after the letterbox)
     # differs from the training camera's: monocular depth is learned as apparent size.
     focal_correction: bool = False
+    pair_score_threshold: float = 0.0  # see DecodeConfig.pair_score_threshold
 
 
 @dataclass
@@ -82,6 +83,7 @@ class Detector:
             max_detections=options.max_detections,
             focal_correction=options.focal_correction,
             training_focal=self.model.info.training_focal,
+            pair_score_threshold=options.pair_score_threshold,
         )
         detections, pairs = decode(outputs, self.layout, calib, affine, (width, height), config)
         detections = with_location_sigma(detections, calib)
