@@ -335,8 +335,20 @@ def quantize_int8(
     for prop in source.metadata_props:  # the layout, its hash and the training facts
         entry = quantized.metadata_props.add()
         entry.key, entry.value = prop.key, prop.value
-    entry = quantized.metadata_props.add()
-    entry.key, entry.value = "monopair.precision", "int8"
+    provenance = {
+        "precision": "int8",
+        "quantization": json.dumps(
+            {
+                "source_sha256": model.info.sha256,
+                "format": "QDQ, uint8 activations, int8 per-channel weights",
+                "fused_heads": fuse,
+                "calibration": {"method": calibrate_method, "frames": len(image_paths)},
+            }
+        ),
+    }
+    for key, value in provenance.items():
+        entry = quantized.metadata_props.add()
+        entry.key, entry.value = f"monopair.{key}", value
     quantized.producer_name = source.producer_name
     onnx.save(quantized, str(out_path))
     OnnxModel(out_path)  # the result must load and validate like any export

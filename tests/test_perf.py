@@ -173,6 +173,10 @@ def test_int8_quantises_the_convs_but_not_the_regressions(tiny_model, scene_imag
     meta = {p.key: p.value for p in proto.metadata_props}
     assert meta["monopair.precision"] == "int8"
     assert meta["monopair.layout_hash"] == model.layout.hash
+    provenance = json.loads(meta["monopair.quantization"])
+    assert provenance["source_sha256"] == OnnxModel(tiny_model).info.sha256
+    assert provenance["calibration"]["frames"] == len(scene_images)
+    assert provenance["fused_heads"] is fuse
 
     producers = {o: n for n in proto.graph.node for o in n.output}
     inits = {i.name: i for i in proto.graph.initializer}
