@@ -46,10 +46,11 @@ from monopair.images import decode_image  # noqa: E402
 from monopair.loadtest import (  # noqa: E402
     LevelResult,
     LoadConfig,
+    probe,
     run_level,
     run_load,
+    scene_frame,
     summarize,
-    synthetic_frame,
     wait_ready,
 )
 from service.settings import ServiceSettings  # noqa: E402
@@ -175,7 +176,7 @@ def ort_alone(model_path: Path, workers: int, threads: int, seconds: float) -> d
     """Inference-only throughput: ``workers`` threads each running the ORT session (with
     ``threads`` intra-op threads, as the service configures it) on the synthetic frame."""
     model = OnnxModel(model_path, RuntimeOptions(intra_op_threads=threads, allow_spinning=False))
-    image = decode_image(synthetic_frame().image)
+    image = decode_image(scene_frame().image)
     size = (model.layout.input_width, model.layout.input_height)
     batch = to_network_input(image, letterbox_affine(image.shape[1::-1], size), size)
     for _ in range(3):
@@ -211,7 +212,7 @@ def ort_alone(model_path: Path, workers: int, threads: int, seconds: float) -> d
 async def overload(
     base_url: str, pid: int, rate: float, requests: int, timeout_s: float, cap: int
 ) -> tuple[LevelResult, list[tuple[float, float]]]:
-    frame = synthetic_frame()
+    frame = scene_frame()
     with RssSampler(pid) as sampler:
         samples, wall = await run_level(
             base_url, frame, cap, requests, requests / rate + 30.0, rate, timeout_s
@@ -255,8 +256,11 @@ def measure_plan(
         # the server reads the same environment: its deadline is this one
         settings = {**runtime, "request_timeout_s": ServiceSettings().request_timeout_s}
         client_timeout = settings["request_timeout_s"] + 5.0  # so a timeout is past the deadline
-        frame = synthetic_frame()
+        frame = scene_frame()
         print(f"server {base}: {runtime}", file=sys.stderr)
+        answer = asyncio.run(probe(base, frame, (), client_timeout))
+        if answer["status"] != 200:
+            raise SystemExit(f"the frame gets {answer}: not a load worth measuring")
         background: dict[str, float] = {}
         pids = (proc.pid, os.getpid())
         with BackgroundCpu(*pids) as cpu:
@@ -283,6 +287,7 @@ def measure_plan(
         saturation = max(lv.throughput_rps for lv in results)
         out = {
             "model": {k: info.get(k) for k in ("path", "sha256", "variant", "version")},
+            "frame": {"source": frame.source, "bytes": len(frame.image), **answer},
             "settings": settings,
             "single": asdict(single),
             "levels": [asdict(lv) for lv in results],
@@ -452,6 +457,20 @@ def _caveats(report: dict) -> list[str]:
     ]
 
 
+def _frame_text(frame: dict) -> str:
+    source = frame.get("source", "")
+    what = (
+        f"a rendered 1242x375 street (`monopair loadtest`'s default, `synth` seed "
+        f"{source.split(':', 1)[1]})"
+        if source.startswith("scene:")
+        else f"`{source}`"
+    )
+    if frame.get("detections") is not None:
+        what += f", {frame['bytes'] // 1024} KB JPEG, on which the model finds "
+        what += f"{frame['detections']} objects and {frame['pairs']} pairs"
+    return what
+
+
 def render_markdown(report: dict, image_rel: str) -> str:
     m, s = report["machine"], report["settings"]
     single = report["single"]
@@ -472,8 +491,8 @@ def render_markdown(report: dict, image_rel: str) -> str:
         f"Model `{report['model']['path']}` (sha256 `{(report['model']['sha256'] or '')[:12]}`), "
         f"server defaults: {s['workers']} worker x {s['intra_op_threads']} ORT threads on "
         f"{s['cpus']} CPUs, queue limit {s['queue_limit']}, deadline "
-        f"{s['request_timeout_s']:.0f} s. Frame: the synthetic 1242x375 JPEG of "
-        "`monopair loadtest` with the KITTI P2, pair refinement on (the service default).",
+        f"{s['request_timeout_s']:.0f} s. Frame: {_frame_text(report.get('frame', {}))}, "
+        "pair refinement on (the service default).",
         "",
         *_caveats(report),
         f"![latency, throughput and RSS]({image_rel})",

@@ -156,7 +156,14 @@ def _loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--requests", type=int, default=200, help="requests per level at most")
     p.add_argument("--duration", type=float, default=60.0, help="seconds per level at most")
     p.add_argument("--rate", type=float, default=None, help="open loop: arrivals per second")
-    p.add_argument("--image", default=None, help="JPEG/PNG frame (default: a synthetic one)")
+    p.add_argument("--image", default=None, help="JPEG/PNG frame (default: one made in code)")
+    p.add_argument(
+        "--frame",
+        choices=("scene", "simple"),
+        default="scene",
+        help="made in code: a rendered street (scene) or a plain drawing (simple, no objects)",
+    )
+    p.add_argument("--scene-seed", type=int, default=4, help="seed of the rendered street")
     p.add_argument("--calib", default=None, help="KITTI calib file of --image")
     p.add_argument("--timeout", type=float, default=30.0, help="client timeout per request (s)")
     p.add_argument("--warmup", type=int, default=2, help="unreported requests first")

@@ -93,6 +93,29 @@ def synthetic_frame(width: int = 1242, height: int = 375, seed: int = 0) -> Fram
     return Frame(jpeg.tobytes(), "synthetic.jpg", "image/jpeg", KITTI_P2, "synthetic")
 
 
+SCENE_SEED = 4  # a busy street: 12 labelled objects, about 10 detections and pair constraints
+
+
+def scene_frame(seed: int = SCENE_SEED) -> Frame:
+    """A procedural KITTI-like street from the project's renderer (``synth.scene``), JPEG.
+
+    Unlike :func:`synthetic_frame`, the default model finds cars and pairs in it, so the
+    head decode and the Ceres pair solve do the work a real frame gives them.
+    """
+    import cv2
+
+    from kitti.io import format_calib
+    from synth.scene import ProceduralConfig, render_procedural
+
+    scene = render_procedural(ProceduralConfig(), np.random.default_rng(seed))
+    ok, jpeg = cv2.imencode(".jpg", scene.image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
+        raise RuntimeError("JPEG encoding failed")
+    return Frame(
+        jpeg.tobytes(), f"scene{seed}.jpg", "image/jpeg", format_calib(scene.calib), f"scene:{seed}"
+    )
+
+
 def file_frame(image_path: str | Path, calib_path: str | Path) -> Frame:
     """A frame from a JPEG/PNG file and a KITTI calib file (sent as its text)."""
     image_path, calib_path = Path(image_path), Path(calib_path)
@@ -395,6 +418,28 @@ async def _scrape(base_url: str, timeout_s: float) -> dict[MetricKey, float] | N
     return parse_metrics(response.text)
 
 
+async def probe(
+    base_url: str, frame: Frame, fields: Sequence[tuple[str, str]] = (), timeout_s: float = 30.0
+) -> dict[str, int | None]:
+    """One request outside any level: what the frame gives (status, detections, pairs)."""
+    import httpx
+
+    body, content_type = multipart_body(frame, fields)
+    async with httpx.AsyncClient(timeout=timeout_s) as client:
+        response = await client.post(
+            f"{base_url}/v1/detect", content=body, headers={"content-type": content_type}
+        )
+    result: dict[str, int | None] = {"status": response.status_code}
+    try:
+        answer = response.json()
+    except ValueError:
+        answer = {}
+    for key in ("detections", "pairs"):
+        value = answer.get(key) if isinstance(answer, dict) else None
+        result[key] = len(value) if isinstance(value, list) else None
+    return result
+
+
 async def wait_ready(base_url: str, timeout_s: float = 60.0) -> None:
     """Poll ``GET /readyz`` until it answers 200; TimeoutError after ``timeout_s``."""
     import httpx
@@ -532,7 +577,12 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError("--requests, --duration and --timeout must be positive")
     if (args.image is None) != (args.calib is None):
         raise ValueError("--image and --calib go together")
-    frame = file_frame(args.image, args.calib) if args.image else synthetic_frame()
+    if args.image:
+        frame = file_frame(args.image, args.calib)
+    elif args.frame == "simple":
+        frame = synthetic_frame()
+    else:
+        frame = scene_frame(args.scene_seed)
     fields = []
     for item in args.field or ():
         name, sep, value = item.partition("=")
@@ -549,19 +599,21 @@ def main(args: argparse.Namespace) -> int:
         fields=tuple(fields),
     )
 
-    async def go() -> list[LevelResult]:
+    async def go() -> tuple[dict[str, int | None], list[LevelResult]]:
         await wait_ready(base_url, timeout_s=min(60.0, args.timeout * 2))
-        return await run_load(base_url, frame, config)
+        answer = await probe(base_url, frame, config.fields, args.timeout)
+        return answer, await run_load(base_url, frame, config)
 
     try:
-        levels = [asdict(level) for level in asyncio.run(go())]
+        answer, results = asyncio.run(go())
     except TimeoutError as exc:  # nothing listening, or a server that never gets ready
         print(f"monopair loadtest: error: {exc}", file=sys.stderr)
         return 2
+    levels = [asdict(level) for level in results]
     report = {
         "title": "monopair loadtest",
         "url": base_url,
-        "frame": {"source": frame.source, "bytes": len(frame.image)},
+        "frame": {"source": frame.source, "bytes": len(frame.image), **answer},
         "config": asdict(config),
         "levels": levels,
     }

@@ -25,6 +25,7 @@ from monopair.loadtest import (
     latency_summary,
     multipart_body,
     parse_metrics,
+    scene_frame,
     stage_breakdown,
     summarize,
     synthetic_frame,
@@ -182,6 +183,16 @@ def test_synthetic_frame_is_a_kitti_sized_deterministic_jpeg() -> None:
     assert image.std() > 20  # a scene, not a flat canvas
 
 
+def test_scene_frame_is_a_rendered_street_with_its_camera() -> None:
+    frame = scene_frame(seed=4)
+    image = cv2.imdecode(np.frombuffer(frame.image, np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape == (375, 1242, 3)
+    assert frame.source == "scene:4"
+    p2 = next(line for line in frame.calib.splitlines() if line.startswith("P2:"))
+    assert float(p2.split()[1]) == pytest.approx(721.5377)  # KITTI's focal length
+    assert scene_frame(seed=4).image == frame.image  # deterministic
+
+
 def test_file_frame_reads_image_and_calib(tmp_path) -> None:
     png = tmp_path / "f.png"
     cv2.imwrite(str(png), np.full((20, 30, 3), 90, np.uint8))
@@ -262,7 +273,10 @@ def test_loadtest_against_a_live_server(server: str, tmp_path) -> None:
     report = json.loads((out / "loadtest.json").read_text())
     single, overload = report["levels"]
     assert [single["concurrency"], overload["concurrency"]] == [1, 4]
-    assert report["frame"]["source"] == "synthetic"
+    assert report["frame"]["source"] == "scene:4"  # the default frame
+    assert report["frame"]["status"] == 200
+    if "MONOPAIR_TEST_MODEL" not in os.environ:  # the trained default model sees the cars
+        assert report["frame"]["detections"] >= 3 and report["frame"]["pairs"] >= 1
 
     # one request at a time: every answer is a 200, and the server saw exactly those
     assert single["status_counts"] == {"200": 12}
