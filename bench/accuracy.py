@@ -168,7 +168,9 @@ def main(argv: list[str] | None = None) -> int:
                     "by_pair_count": {
                         k: {"frames": n, "off": a, "on": b} for k, (a, b, n) in groups.items()
                     },
-                    "median_per_frame": {k: float(np.median(v)) for k, v in times.items()},  # ms, or counts
+                    "median_per_frame": {
+                        k: float(np.median(v)) for k, v in times.items()
+                    },  # ms, or counts
                 },
                 indent=1,
             )

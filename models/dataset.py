@@ -90,7 +90,9 @@ def load_frames(
         objects, dontcare = objects_from_labels(ds.label(frame), layout.classes)
         out.append(
             Frame(
-                image=warp_image(np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8), A, size),
+                image=warp_image(
+                    np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8), A, size
+                ),
                 objects=replace(objects, bbox=transform_boxes(objects.bbox, A)),
                 dontcare=transform_boxes(dontcare, A),
                 P=geometry.transform_projection(A, ds.calib(frame).camera.P),
