@@ -1,0 +1,100 @@
+"""The library pipeline and `monopair detect` on the committed default model."""
+
+import numpy as np
+import pytest
+
+from models.decode import DecodeConfig, decode
+from models.layout import Layout
+from models.runtime import DEFAULT_MODEL
+from models.types import Calibration
+
+LAYOUT = Layout()
+P = np.array([[707.05, 0.0, 604.08, 45.76], [0.0, 707.05, 180.51, -0.35], [0.0, 0.0, 1.0, 0.005]])
+AFFINE = np.array([[0.512, 0.0, 2.0], [0.0, 0.512, 0.0], [0.0, 0.0, 1.0]])
+
+
+def dense_outputs(fill: float = 0.0) -> dict[str, np.ndarray]:
+    H, W = LAYOUT.output_height, LAYOUT.output_width
+    out = {b.name: np.full((1, b.channels, H, W), fill, np.float32) for b in LAYOUT.branches}
+    for name in ("depth", "sigma_depth", "sigma_offset_3d", "sigma_pair"):
+        out[name][:] = 10.0 if name == "depth" else 1.0
+    out["dimensions"][:] = np.array([1.5, 1.6, 3.9], np.float32)[None, :, None, None]
+    return out
+
+
+def with_peaks(out, cells):
+    for c, y, x in cells:
+        out["heatmap"][0, c, y, x] = 0.9
+    return out
+
+
+def test_no_peaks_gives_no_detections():
+    dets, pairs = decode(dense_outputs(), LAYOUT, Calibration(P), AFFINE, (1242, 375))
+    assert len(dets) == 0 and len(pairs) == 0
+
+
+def test_non_finite_outputs_are_dropped_not_raised():
+    out = with_peaks(dense_outputs(), [(0, 20, 40), (0, 20, 80), (0, 30, 120)])
+    out["depth"][0, 0, 20, 40] = np.nan
+    out["sigma_depth"][0, 0, 20, 80] = np.inf
+    out["pair_distance"][:] = np.nan
+    dets, pairs = decode(out, LAYOUT, Calibration(P), AFFINE, (1242, 375))
+    assert len(dets) == 1  # NaN depth and infinite sigma_z are both dropped
+    assert np.all(np.isfinite(dets.location)) and np.all(np.isfinite(dets.sigma_depth))
+    assert len(pairs) == 0  # NaN pair distances never reach the solver
+
+
+def test_depth_near_zero_and_duplicate_centres():
+    out = with_peaks(dense_outputs(), [(0, 20, 40), (0, 20, 42)])
+    out["depth"][0, 0, 20, 40] = 1e-4  # behind the near plane: dropped
+    dets, _ = decode(out, LAYOUT, Calibration(P), AFFINE, (1242, 375))
+    assert len(dets) == 1 and dets.depth[0] == pytest.approx(10.0)
+    # Two classes at the same cell: both kept, never paired (different classes).
+    out = with_peaks(dense_outputs(), [(0, 20, 40), (1, 20, 40)])
+    dets, pairs = decode(
+        out, LAYOUT, Calibration(P), AFFINE, (1242, 375), DecodeConfig(score_threshold=0.5)
+    )
+    assert len(dets) == 2 and len(pairs) == 0
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    from monopair.cli import main
+
+    root = tmp_path_factory.mktemp("rendered")
+    assert (
+        main(
+            [
+                "synth",
+                str(root),
+                "--frames",
+                "6",
+                "--seed",
+                "5",
+                "--workers",
+                "1",
+                "--val-fraction",
+                "0.5",
+            ]
+        )
+        == 0
+    )
+    return root
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_detect_data_writes_files_the_evaluator_reads(rendered, tmp_path):
+    from kitti.evaluate import evaluate_kitti
+    from kitti.io import read_label
+    from monopair.cli import main
+
+    out = tmp_path / "pred"
+    assert main(["detect", "--data", str(rendered), "--split", "val", "--out", str(out)]) == 0
+    frames = (rendered / "ImageSets" / "val.txt").read_text().split()
+    assert sorted(p.stem for p in out.glob("*.txt")) == sorted(frames)
+    for frame in frames:
+        assert all(o.score is not None for o in read_label(out / f"{frame}.txt"))
+    report = evaluate_kitti(rendered / "training" / "label_2", out, frames)
+    assert set(report) == {"Car", "Pedestrian", "Cyclist"}
+    # On its own kind of frames the default model finds cars.
+    assert report["Car"]["strict"]["bbox"]["AP40"][2] > 10.0
