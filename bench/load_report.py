@@ -31,7 +31,7 @@ import threading
 import time
 import urllib.request
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -276,6 +276,11 @@ def measure_plan(
                 )
             )
         background["levels"] = cpu.share
+        polite = None
+        if with_overload:  # the top level again, with clients that wait Retry-After
+            config = LoadConfig((levels[-1],), args.requests, 90.0, None, client_timeout, 0)
+            polite = asyncio.run(run_load(base, frame, replace(config, honor_retry_after=True)))[0]
+            print(f"  c={levels[-1]} polite: {polite.throughput_rps} rps", file=sys.stderr)
         for lv in results:
             print(f"  c={lv.concurrency}: {lv.throughput_rps} rps {lv.latency_ms}", file=sys.stderr)
         with BackgroundCpu(*pids) as cpu:
@@ -291,6 +296,7 @@ def measure_plan(
             "settings": settings,
             "single": asdict(single),
             "levels": [asdict(lv) for lv in results],
+            "polite": asdict(polite) if polite else None,
             "ort_alone": alone,
             "saturation_rps": saturation,
             "background_cpu": background,
@@ -534,6 +540,24 @@ def render_markdown(report: dict, image_rel: str) -> str:
             f"{_ms(st.get('queue_wait', {}).get('mean_ms'))} | "
             f"{_ms(st.get('total', {}).get('mean_ms'))} |"
         )
+    polite = report.get("polite")
+    if polite:
+        lat, st = polite["latency_ms"], polite["server_stages"]
+        lines.append(
+            f"| {polite['concurrency']}, clients wait Retry-After | {polite['requests']} | "
+            f"{polite['throughput_rps']:.2f} | {_ms(lat['p50'])} | {_ms(lat['p95'])} | "
+            f"{_ms(lat['p99'])} | {100 * polite['rate_503']:.1f}% | "
+            f"{100 * polite['error_rate']:.1f}% | {polite['timeouts']} | "
+            f"{_ms(st.get('queue_wait', {}).get('mean_ms'))} | "
+            f"{_ms(st.get('total', {}).get('mean_ms'))} |"
+        )
+        lines += [
+            "",
+            "A client here sends its next request as soon as it has an answer, 503 or not, so "
+            "past the admission limit (workers + queue) it retries at once and the 503 storm "
+            "takes CPU from the detections; the last row repeats the top level with clients "
+            "that wait the `Retry-After` of a 503 first.",
+        ]
     alone = report["ort_alone"]
     lines += [
         "",

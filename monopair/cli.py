@@ -170,6 +170,9 @@ def _loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--field", action="append", default=None, help="extra form field NAME=VALUE (repeat)"
     )
+    p.add_argument(
+        "--honor-retry-after", action="store_true", help="after a 503, wait its Retry-After"
+    )
     p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback host")
     p.add_argument("--out", required=True, help="directory for loadtest.json + loadtest.png")
     p.set_defaults(handler=_lazy("monopair.loadtest:main"))

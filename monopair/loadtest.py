@@ -324,19 +324,26 @@ def _send_rate(samples: Sequence[Sample]) -> float:
     return round((len(sends) - 1) / (sends[-1] - sends[0]), 3)
 
 
-async def _send(client, url: str, body: bytes, headers: dict[str, str]) -> tuple[int, str]:
+async def _send(
+    client, url: str, body: bytes, headers: dict[str, str]
+) -> tuple[int, str, float | None]:
+    """(status, transport error, Retry-After seconds) of one POST."""
     import httpx
 
     try:
         response = await client.post(url, content=body, headers=headers)
         await response.aread()
-        return response.status_code, ""
     except httpx.TimeoutException:
-        return 0, "timeout"
+        return 0, "timeout", None
     except httpx.ConnectError:
-        return 0, "connect"
+        return 0, "connect", None
     except httpx.TransportError as exc:
-        return 0, type(exc).__name__
+        return 0, type(exc).__name__, None
+    try:
+        retry_after = float(response.headers.get("retry-after", ""))
+    except ValueError:
+        retry_after = None
+    return response.status_code, "", retry_after
 
 
 async def run_level(
@@ -348,11 +355,14 @@ async def run_level(
     rate_rps: float | None = None,
     timeout_s: float = 30.0,
     fields: Sequence[tuple[str, str]] = (),
+    honor_retry_after: bool = False,
 ) -> tuple[list[Sample], float]:
     """Send up to ``max_requests`` for at most ``max_duration_s``; (samples, wall seconds).
 
     No request is started after ``max_duration_s``; those in flight then get at most
-    ``timeout_s`` more, so a level ends within ``max_duration_s + timeout_s``.
+    ``timeout_s`` more, so a level ends within ``max_duration_s + timeout_s``. Closed loop,
+    a client sends its next request at once after a 503, unless ``honor_retry_after``: then
+    it first waits the answer's ``Retry-After``.
     """
     import httpx
 
@@ -370,10 +380,11 @@ async def run_level(
         start = loop.time()
         stop_at = start + max_duration_s
 
-        async def one(due: float) -> None:
+        async def one(due: float) -> float | None:
             lag = loop.time() - due
-            status, error = await _send(client, url, body, headers)
+            status, error, retry_after = await _send(client, url, body, headers)
             samples.append(Sample(due - start, loop.time() - due, status, error, lag))
+            return retry_after if status == 503 else None
 
         if rate_rps is None:
             issued = 0
@@ -382,7 +393,9 @@ async def run_level(
                 nonlocal issued
                 while issued < max_requests and loop.time() < stop_at:
                     issued += 1
-                    await one(loop.time())
+                    retry_after = await one(loop.time())
+                    if honor_retry_after and retry_after:  # a polite client backs off
+                        await asyncio.sleep(max(0.0, min(retry_after, stop_at - loop.time())))
 
             await asyncio.gather(*(worker() for _ in range(concurrency)))
         else:
@@ -468,6 +481,7 @@ class LoadConfig:
     timeout_s: float = 30.0
     warmup: int = 2  # requests before the first level (not reported)
     fields: tuple[tuple[str, str], ...] = ()  # extra form fields (refine=false, format=kitti)
+    honor_retry_after: bool = False  # closed loop: wait Retry-After after a 503
 
 
 async def run_load(
@@ -494,6 +508,7 @@ async def run_load(
             config.rate_rps,
             config.timeout_s,
             config.fields,
+            config.honor_retry_after,
         )
         after = await _scrape(base_url, config.timeout_s)
         level = summarize(samples, concurrency, config.rate_rps, wall)
@@ -597,6 +612,7 @@ def main(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
         warmup=args.warmup,
         fields=tuple(fields),
+        honor_retry_after=args.honor_retry_after,
     )
 
     async def go() -> tuple[dict[str, int | None], list[LevelResult]]:

@@ -314,3 +314,13 @@ def test_open_loop_rate_is_kept(server: str, tmp_path) -> None:
     assert level["wall_s"] >= 0.7
     assert level["sent_rps"] == pytest.approx(10.0, rel=0.25)  # the client kept the schedule
     assert level["status_counts"].get("200", 0) >= 1
+
+
+def test_polite_clients_wait_retry_after(server: str, tmp_path) -> None:
+    out = tmp_path / "polite"
+    args = ["loadtest", server, "--concurrency", "4", "--requests", "200", "--duration", "2"]
+    assert cli.main([*args, "--honor-retry-after", "--warmup", "0", "--out", str(out)]) == 0
+    (level,) = json.loads((out / "loadtest.json").read_text())["levels"]
+    # Retry-After is 1 s: in 2 s each of the 4 clients can meet at most 3 503s (at 0, 1, 2 s)
+    assert 0 < level["status_counts"].get("503", 0) <= 12
+    assert level["status_counts"].get("200", 0) >= 1
