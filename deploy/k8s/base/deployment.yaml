@@ -71,10 +71,10 @@ spec:
           resources:
             requests:
               cpu: "2"
-              memory: 1Gi
+              memory: 512Mi
             limits:
               cpu: "2"
-              memory: 1Gi
+              memory: 512Mi
           startupProbe:  # model load + warm-up: up to 120 s before liveness takes over
             httpGet:
               path: /readyz
