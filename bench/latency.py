@@ -237,6 +237,45 @@ def torch_eager(
     return run, source
 
 
+def measure_peaks(n: int = 4096) -> dict[str, float]:
+    """This machine's GEMM throughput now, all cores (GFLOP/s, best of 3): fp32 and bf16
+    through torch's oneDNN (AMX for bf16 where the CPU has it); without torch, fp32 through
+    numpy's BLAS (single-threaded under OPENBLAS_NUM_THREADS=1)."""
+
+    def best(run: Callable[[], object]) -> float:
+        run()
+        times = []
+        for _ in range(3):
+            tic = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - tic)
+        return 2 * n**3 / min(times) / 1e9
+
+    rng = np.random.default_rng(0)
+    a = rng.random((n, n), dtype=np.float32)
+    b = rng.random((n, n), dtype=np.float32)
+    try:
+        import torch
+    except ImportError:
+        return {"fp32": best(lambda: a @ b)}
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0))))
+    ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+    ha, hb = ta.bfloat16(), tb.bfloat16()
+    return {"fp32": best(lambda: ta @ tb), "bf16": best(lambda: ha @ hb)}
+
+
+def _busy_seconds() -> float:
+    """CPU seconds the whole machine has spent busy since boot (from /proc/stat)."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+    user, nice, system, _idle, _iowait, irq, softirq, steal = fields[:8]
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_seconds() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 # ----------------------------------------------------------------------------- HTTP
 
 
@@ -434,6 +473,9 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         "stages": {},
     }
     stages: dict[str, dict[str, Any]] = report["stages"]
+    wall, busy, own = time.perf_counter(), _busy_seconds(), _own_seconds()
+    if not args.no_peak:
+        report["measured_peak_gflops"] = measure_peaks()
 
     # --- decode
     jpegs = [f.jpeg for f in frames]
@@ -667,6 +709,9 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             result = bench_http(path, frames, args.http_requests, env)
             report["http"][name] = result.__dict__ | {"env": env}
     tmp.cleanup()
+    wall = time.perf_counter() - wall
+    others = (_busy_seconds() - busy) - (_own_seconds() - own)
+    report["background_cpu_load"] = max(0.0, others) / (wall * report["machine"]["cpus"])
     return report
 
 
@@ -737,16 +782,29 @@ def markdown(report: dict[str, Any]) -> str:
         f"Model `{Path(inf['model']).name}`: {inf['flops'] / 1e9:.2f} GFLOP per frame "
         f"(convs, counted from the ONNX graph). PyTorch: {inf['torch']}.",
         "",
-        "| inference variant | median / p99 (ms) | GFLOP/s | of fp32 peak (143) "
-        "| of bf16 peak (510) |",
-        "|---|---|---|---|---|",
+        "| inference variant | median / p99 (ms) | GFLOP/s | of 143 (issue, fp32) "
+        "| of 510 (issue, bf16) | of fp32 GEMM now | of bf16 GEMM now |",
+        "|---|---|---|---|---|---|---|",
     ]
+    measured = report.get("measured_peak_gflops", {})
+
+    def share(g: float, peak: float | None) -> str:
+        return f"{100 * g / peak:.0f}%" if peak else "-"
+
     for name, s in stages["inference"].items():
         g = inf["achieved_gflops"].get(name, float("nan"))
         lines.append(
-            f"| {name} | {_ms(s)} | {g:.0f} | {100 * g / PEAK_GFLOPS['fp32']:.0f}% "
-            f"| {100 * g / PEAK_GFLOPS['bf16']:.0f}% |"
+            f"| {name} | {_ms(s)} | {g:.0f} | {share(g, PEAK_GFLOPS['fp32'])} "
+            f"| {share(g, PEAK_GFLOPS['bf16'])} | {share(g, measured.get('fp32'))} "
+            f"| {share(g, measured.get('bf16'))} |"
         )
+    peaks = ", ".join(f"{k} {v:.0f}" for k, v in measured.items()) or "not measured"
+    lines += [
+        "",
+        f"GEMM 4096^2 in this run (GFLOP/s): {peaks}. Background CPU load from other "
+        f"processes during the run: {100 * report.get('background_cpu_load', 0.0):.0f}% "
+        "of the machine.",
+    ]
     if "runtime_sweep" in report:
         sweep = report["runtime_sweep"]
         names = list(sweep)
@@ -804,6 +862,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-torch", action="store_true")
     parser.add_argument("--no-fuse", action="store_true", help="skip the fused-heads variant")
     parser.add_argument("--no-sweep", action="store_true", help="skip the ORT options sweep")
+    parser.add_argument("--no-peak", action="store_true", help="skip measuring GEMM peaks")
     parser.add_argument(
         "--runtime",
         type=json.loads,
