@@ -19,8 +19,10 @@ On 1242x375 rendered val frames, JPEG-encoded (quality 90), it times, in one run
   at concurrency 1, the server's own stage times and its RSS after a short 4-way burst.
 
 Reports median and p99 per figure, the naive / ours ratios and the model's FLOPs against
-this CPU's peak. Variants are timed round-robin within a stage so that background load
-hits all of them alike (PyTorch last, by itself: its OpenMP threads spin after each op).
+this CPU's peak. Variants take turns within a stage so that background load hits all of
+them alike: call by call for single-threaded stages, in blocks of 20 calls with a pause
+between blocks for the multi-threaded ones (ORT and PyTorch threads spin after a run, and
+would otherwise slow the next variant down; PyTorch runs after ORT, by itself).
 """
 
 from __future__ import annotations
@@ -105,6 +107,31 @@ def time_round_robin(
             elapsed = (time.perf_counter() - tic) * 1000.0
             if k >= warmup:
                 samples[name].append(elapsed)
+    return {name: summarize(values) for name, values in samples.items()}
+
+
+def time_blocks(
+    variants: dict[str, Callable[[int], object]],
+    repeats: int,
+    block: int = 20,
+    pause_s: float = 0.05,
+) -> dict[str, dict[str, float]]:
+    """Like ``time_round_robin`` for multi-threaded runtimes: each variant runs ``block``
+    timed calls in a row (after one untimed call), variants take turns block by block, with
+    a pause between blocks. Interleaving call by call would time each session against the
+    previous one's intra-op threads, which keep spinning for a while after a run."""
+    samples: dict[str, list[float]] = {name: [] for name in variants}
+    names = list(variants)
+    k = 0
+    for round_ in range(max(1, -(-repeats // block))):
+        for name in names if round_ % 2 else names[::-1]:
+            time.sleep(pause_s)
+            variants[name](k)
+            for _ in range(min(block, repeats - len(samples[name]))):
+                k += 1
+                tic = time.perf_counter()
+                variants[name](k)
+                samples[name].append((time.perf_counter() - tic) * 1000.0)
     return {name: summarize(values) for name, values in samples.items()}
 
 
@@ -449,9 +476,7 @@ def sweep_runtime(
         def runner(m: OnnxModel) -> Callable[[int], object]:
             return lambda k: m.run(batches[k % len(batches)])
 
-        out[model_name] = time_round_robin(
-            {name: runner(m) for name, m in sessions.items()}, repeats, warmup=3
-        )
+        out[model_name] = time_blocks({name: runner(m) for name, m in sessions.items()}, repeats)
     return out
 
 
@@ -537,7 +562,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         int8 = OnnxModel(args.int8, RuntimeOptions(**args.runtime))
         variants[ORT_INT8] = lambda k: int8.run(batches[k % len(batches)])
         models[ORT_INT8] = args.int8
-    inference = time_round_robin(variants, repeats, warmup=3)
+    inference = time_blocks(variants, repeats)
     torch_note = "skipped (--no-torch)"
     if not args.no_torch:
         try:
@@ -549,13 +574,12 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             torch_note = f"skipped: {exc}"
         else:
             time.sleep(0.5)
-            inference |= time_round_robin(
+            inference |= time_blocks(
                 {
                     TORCH_EAGER: lambda k: eager(batches[k % len(batches)], False),
                     TORCH_BF16: lambda k: eager(batches[k % len(batches)], True),
                 },
                 repeats,
-                warmup=3,
             )
             want = eager(batches[0], False)
             got = detector.model.run(batches[0])
@@ -692,7 +716,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     for name, path in models.items():
         d = detector if path == args.model else Detector(path, RuntimeOptions(**args.runtime))
         e2e[name] = pipeline_of(d)
-    stages["in_process_total"] = time_round_robin(e2e, repeats)
+    stages["in_process_total"] = time_blocks(e2e, repeats)
 
     # --- HTTP: the service as configured (its own thread plan and ORT settings)
     report["http"] = {}

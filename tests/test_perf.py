@@ -22,6 +22,7 @@ from bench.latency import (  # noqa: E402
     decode_pil,
     naive_preprocess,
     summarize,
+    time_blocks,
     time_round_robin,
 )
 from bench.quantize import (  # noqa: E402
@@ -319,3 +320,17 @@ def test_runtime_options_reach_the_session_and_keep_outputs(tiny_model):
         want, got = a.run(batch), b.run(batch)
         for name in ("heatmap", "depth", "dimensions", "pair_distance"):
             np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6)
+
+
+def test_block_timing_runs_each_variant_in_blocks_of_consecutive_calls():
+    calls: list[tuple[str, int]] = []
+    stats = time_blocks(
+        {"a": lambda k: calls.append(("a", k)), "b": lambda k: calls.append(("b", k))},
+        repeats=5,
+        block=2,
+        pause_s=0.0,
+    )
+    assert stats["a"]["n"] == stats["b"]["n"] == 5
+    names = [n for n, _ in calls]
+    # 3 rounds of (1 untimed + up to 2 timed) per variant, variants taking turns
+    assert names == ["b"] * 3 + ["a"] * 3 + ["a"] * 3 + ["b"] * 3 + ["b"] * 2 + ["a"] * 2
