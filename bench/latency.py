@@ -452,15 +452,16 @@ def bench_http(
 
 # ----------------------------------------------------------------------------- ORT options
 
+_ORT_LIKE = {"stop_spinning_after_run": False, "denormal_as_zero": False}
 SWEEP: dict[str, dict[str, Any]] = {
-    "2 threads, spinning (ORT's default behaviour)": {"intra_op_threads": 2},
-    "2 threads, no spinning (service default)": {"intra_op_threads": 2, "allow_spinning": False},
-    "2 threads, spinning, stop after each run": {
+    "2 threads, spinning (ORT's defaults)": {"intra_op_threads": 2, **_ORT_LIKE},
+    "2 threads, no spinning (the service's default)": {
         "intra_op_threads": 2,
-        "stop_spinning_after_run": True,
+        "allow_spinning": False,
     },
-    "2 threads, spinning, dynamic block base 4": {"intra_op_threads": 2, "dynamic_block_base": 4},
-    "2 threads, spinning, no denormal flush": {"intra_op_threads": 2, "denormal_as_zero": False},
+    "2 threads, spinning, stop after each run (RuntimeOptions default)": {"intra_op_threads": 2},
+    "... + dynamic block base 4": {"intra_op_threads": 2, "dynamic_block_base": 4},
+    "... without denormal flush": {"intra_op_threads": 2, "denormal_as_zero": False},
     "1 thread": {"intra_op_threads": 1},
 }
 

@@ -30,8 +30,9 @@ class RuntimeOptions:
     optimized_model_path: str | None = None  # save the optimised graph here (faster reloads)
     denormal_as_zero: bool = True  # flush-to-zero: no slow microcode path for tiny activations
     # Stop the intra-op threads' busy-wait when a run ends (spinning still bridges the gaps
-    # between the ops of one run): no CPU burnt between requests.
-    stop_spinning_after_run: bool = False
+    # between the ops of one run): the latency of spinning without its ~30 ms of CPU burnt
+    # after every run (docs/performance.md).
+    stop_spinning_after_run: bool = True
     dynamic_block_base: int = 0  # > 0: ORT splits parallel loops into shrinking blocks
 
 
