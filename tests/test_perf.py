@@ -334,3 +334,17 @@ def test_block_timing_runs_each_variant_in_blocks_of_consecutive_calls():
     names = [n for n, _ in calls]
     # 3 rounds of (1 untimed + up to 2 timed) per variant, variants taking turns
     assert names == ["b"] * 3 + ["a"] * 3 + ["a"] * 3 + ["b"] * 3 + ["b"] * 2 + ["a"] * 2
+
+
+def test_committed_int8_model_is_quantised_from_the_committed_fp32_model():
+    from models.runtime import DEFAULT_MODEL
+
+    int8_path = DEFAULT_MODEL.with_name("monopair_lite_int8.onnx")
+    if not (DEFAULT_MODEL.is_file() and int8_path.is_file()):
+        pytest.skip("the default fp32 or int8 model is not committed")
+    fp32, int8 = OnnxModel(DEFAULT_MODEL), OnnxModel(int8_path)
+    provenance = json.loads(int8.info.metadata["quantization"])
+    # a retrained fp32 model needs a new int8 one: python -m bench.quantize (docs/performance.md)
+    assert provenance["source_sha256"] == fp32.info.sha256
+    assert int8.info.metadata["precision"] == "int8"
+    assert int8.layout == fp32.layout and int8.outputs == fp32.outputs
