@@ -593,6 +593,23 @@ def render_markdown(report: dict, image_rel: str) -> str:
             f"{100 * row['saturation_rps'] / row['ort_alone_rps']:.0f}% | "
             f"{row['server_inference_ms']:.1f} | {100 * row.get('background_cpu', 0.0):.0f}% |"
         )
+    if len(report["plans"]) > 1:
+        default, *_ = report["plans"]
+        best = max(report["plans"], key=lambda r: r["saturation_rps"])
+        meets = [
+            f"{r['workers']} x {r['intra_op_threads']}"
+            for r in report["plans"]
+            if r["c2_p99_ms"] is not None and r["c2_p99_ms"] <= 2 * r["single_p50_ms"]
+        ]
+        lines += [
+            "",
+            f"Highest saturated throughput: {best['workers']} x {best['intra_op_threads']}, "
+            f"{best['saturation_rps']:.2f} req/s "
+            f"({100 * best['saturation_rps'] / default['saturation_rps'] - 100:+.0f}% vs the "
+            "default). p99 at concurrency 2 within 2x its own single-stream p50: "
+            + (", ".join(meets) if meets else "no plan")
+            + ".",
+        ]
     lines += [""]
     over = report["overload"]
     lv = over["level"]
@@ -675,7 +692,7 @@ def plot(report: dict, path: Path) -> None:
     )
     ax_503.set(ylabel="503 share (%)", ylim=(0, 100))
     handles = [h for ax in (ax_thr, ax_503) for h in ax.get_legend_handles_labels()[0]]
-    ax_thr.legend(handles, [h.get_label() for h in handles], loc="center right")
+    ax_thr.legend(handles, [h.get_label() for h in handles], loc="lower left")
     for ax in (ax_lat, ax_thr):
         ax.set_xscale("log", base=2)
         ax.set_xticks(conc, [str(c) for c in conc])
