@@ -243,9 +243,7 @@ def torch_eager(
     from models.train import load_network
 
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0))))
-    # Trained weights make denormal activations; without flush-to-zero oneDNN's fp32 eager
-    # runs ~20x slower on them (docs/performance.md), which is not the comparison we want.
-    torch.set_flush_denormal(True)
+    torch.set_flush_denormal(True)  # as ORT may do on this thread: same footing
     if checkpoint is not None and checkpoint.is_file():
         net, _ = load_network(checkpoint)
         source = str(checkpoint)
@@ -452,7 +450,7 @@ def bench_http(
 
 # ----------------------------------------------------------------------------- ORT options
 
-_ORT_LIKE = {"stop_spinning_after_run": False, "denormal_as_zero": False}
+_ORT_LIKE = {"stop_spinning_after_run": False}
 SWEEP: dict[str, dict[str, Any]] = {
     "2 threads, spinning (ORT's defaults)": {"intra_op_threads": 2, **_ORT_LIKE},
     "2 threads, no spinning (the service's default)": {
@@ -461,7 +459,7 @@ SWEEP: dict[str, dict[str, Any]] = {
     },
     "2 threads, spinning, stop after each run (RuntimeOptions default)": {"intra_op_threads": 2},
     "... + dynamic block base 4": {"intra_op_threads": 2, "dynamic_block_base": 4},
-    "... without denormal flush": {"intra_op_threads": 2, "denormal_as_zero": False},
+    "... + denormal flush": {"intra_op_threads": 2, "denormal_as_zero": True},
     "1 thread": {"intra_op_threads": 1},
 }
 

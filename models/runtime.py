@@ -28,7 +28,9 @@ class RuntimeOptions:
     inter_op_threads: int = 1
     allow_spinning: bool = True
     optimized_model_path: str | None = None  # save the optimised graph here (faster reloads)
-    denormal_as_zero: bool = True  # flush-to-zero: no slow microcode path for tiny activations
+    # Flush denormals to zero (sets FTZ/DAZ on the thread creating the first session, too).
+    # No measurable effect on this model's ORT kernels (docs/performance.md), so off.
+    denormal_as_zero: bool = False
     # Stop the intra-op threads' busy-wait when a run ends (spinning still bridges the gaps
     # between the ops of one run): the latency of spinning without its ~30 ms of CPU burnt
     # after every run (docs/performance.md).

@@ -305,15 +305,22 @@ def test_http_benchmark_posts_real_requests(tiny_model):
 def test_runtime_options_reach_the_session_and_keep_outputs(tiny_model):
     from models.runtime import RuntimeOptions, _session_options
 
-    tuned = RuntimeOptions(intra_op_threads=2, stop_spinning_after_run=True, dynamic_block_base=4)
+    tuned = RuntimeOptions(
+        intra_op_threads=2,
+        stop_spinning_after_run=True,
+        dynamic_block_base=4,
+        denormal_as_zero=True,
+    )
     so = _session_options(tuned)
     assert so.get_session_config_entry("session.force_spinning_stop") == "1"
     assert so.get_session_config_entry("session.dynamic_block_base") == "4"
     assert so.get_session_config_entry("session.set_denormal_as_zero") == "1"
     assert so.intra_op_num_threads == 2
-    plain = _session_options(RuntimeOptions(denormal_as_zero=False, allow_spinning=False))
+    plain = _session_options(RuntimeOptions(allow_spinning=False, stop_spinning_after_run=False))
     assert plain.get_session_config_entry("session.set_denormal_as_zero") == "0"
     assert plain.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    with pytest.raises(RuntimeError, match="does not have configuration"):
+        plain.get_session_config_entry("session.force_spinning_stop")
 
     a, b = OnnxModel(tiny_model), OnnxModel(tiny_model, tuned)
     for batch in _batches(a, 2, seed=5):
