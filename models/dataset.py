@@ -45,14 +45,6 @@ def objects_from_labels(
     return objects, dontcare
 
 
-def transform_boxes(boxes: NDArray, affine: NDArray) -> NDArray:
-    """Axis-aligned boxes (K, 4) through a scale+shift affine."""
-    return np.concatenate(
-        [geometry.apply_affine(affine, boxes[:, :2]), geometry.apply_affine(affine, boxes[:, 2:])],
-        axis=1,
-    )
-
-
 @dataclass
 class Frame:
     image: NDArray[np.uint8]  # (H, W, 3) RGB, letterboxed to the input size
@@ -93,8 +85,8 @@ def load_frames(
                 image=warp_image(
                     np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8), A, size
                 ),
-                objects=replace(objects, bbox=transform_boxes(objects.bbox, A)),
-                dontcare=transform_boxes(dontcare, A),
+                objects=replace(objects, bbox=geometry.apply_affine_boxes(A, objects.bbox)),
+                dontcare=geometry.apply_affine_boxes(A, dontcare),
                 P=geometry.transform_projection(A, ds.calib(frame).camera.P),
             )
         )
@@ -119,11 +111,11 @@ def make_sample(
             tx, ty = rng.uniform(-augment.shift_range, augment.shift_range, 2)
             A = geometry.affine_matrix(s, s, 0.5 * W * (1 - s) + tx * W, 0.5 * H * (1 - s) + ty * H)
             image = warp_image(image, A, (W, H))
-            boxes = transform_boxes(objects.bbox, A)
+            boxes = geometry.apply_affine_boxes(A, objects.bbox)
             boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, W - 1)
             boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, H - 1)
             objects = replace(objects, bbox=boxes)
-            dontcare, P, with_3d = transform_boxes(dontcare, A), A @ P, False
+            dontcare, P, with_3d = geometry.apply_affine_boxes(A, dontcare), A @ P, False
     targets = encode(objects, P, layout, with_3d=with_3d, ignore_boxes=dontcare)
     targets["image"] = np.ascontiguousarray(image.transpose(2, 0, 1))
     return targets

@@ -92,13 +92,7 @@ def decode(
     center_2d_feat = keypoint + off2d
     c2d = center_2d_feat * d
     corners = np.concatenate([c2d - 0.5 * size * d, c2d + 0.5 * size * d], axis=1)
-    bbox = np.concatenate(
-        [
-            geometry.apply_affine(inverse, corners[:, :2]),
-            geometry.apply_affine(inverse, corners[:, 2:]),
-        ],
-        axis=1,
-    )
+    bbox = geometry.apply_affine_boxes(inverse, corners)
     width, height = image_size
     bbox[:, [0, 2]] = np.clip(bbox[:, [0, 2]], 0, width - 1)
     bbox[:, [1, 3]] = np.clip(bbox[:, [1, 3]], 0, height - 1)

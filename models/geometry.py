@@ -191,3 +191,9 @@ def apply_affine(affine: ArrayLike, uv: ArrayLike) -> FloatArray:
     A = np.asarray(affine, dtype=np.float64)
     pts = np.asarray(uv, dtype=np.float64)
     return pts @ A[:2, :2].T + A[:2, 2]
+
+
+def apply_affine_boxes(affine: ArrayLike, boxes: ArrayLike) -> FloatArray:
+    """Map axis-aligned boxes (K, 4: x1 y1 x2 y2) through a scale+shift affine."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    return np.concatenate([apply_affine(affine, b[:, :2]), apply_affine(affine, b[:, 2:])], axis=1)
