@@ -59,6 +59,10 @@ class Augment:
     scale_shift: float = 0.3  # probability of a 2D-only random scale/shift
     scale_range: tuple[float, float] = (0.75, 1.25)
     shift_range: float = 0.1  # fraction of the input size
+    photometric: float = 0.0  # probability of brightness/contrast/saturation/blur/noise jitter
+    # probability of blending a crop of an unlabelled real frame over the image, and real
+    # detail into the labelled boxes (needs TrainConfig.real_frames); a style adaptation
+    real_blend: float = 0.0
 
 
 def load_frames(
@@ -93,14 +97,77 @@ def load_frames(
     return out
 
 
+def load_real_frames(folder: str | Path, layout: Layout, progress: bool = True) -> NDArray[np.uint8]:
+    """Every image under ``folder`` (recursively), letterboxed to the input size: (N, H, W, 3) RGB."""
+    paths = sorted(p for p in Path(folder).rglob("*") if p.suffix.lower() in (".png", ".jpg"))
+    if not paths:
+        raise FileNotFoundError(f"{folder}: no .png/.jpg images for real_frames")
+    size = (layout.input_width, layout.input_height)
+    out = []
+    for path in tqdm(paths, desc="load real frames", unit="frame", disable=not progress):
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise FileNotFoundError(f"cannot read image {path}")
+        A = letterbox_affine((bgr.shape[1], bgr.shape[0]), size)
+        out.append(warp_image(np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8), A, size))
+    return np.stack(out)
+
+
+def photometric_jitter(image: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
+    """Brightness, contrast, saturation, blur and sensor noise, each at random strength."""
+    x = image.astype(np.float32)
+    grey = x.mean(axis=2, keepdims=True)
+    x = grey + (x - grey) * rng.uniform(0.6, 1.4)  # saturation
+    x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean() * rng.uniform(0.7, 1.3)
+    sigma = rng.uniform(0.0, 1.2)
+    if sigma > 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), sigma)
+    x += rng.normal(0.0, rng.uniform(0.0, 6.0), x.shape).astype(np.float32)
+    return np.clip(x, 0, 255).astype(np.uint8)
+
+
+def real_blend(
+    image: NDArray[np.uint8], boxes: NDArray, real: NDArray[np.uint8], rng: np.random.Generator
+) -> NDArray[np.uint8]:
+    """Blend a random real frame over the image (alpha 0.05-0.3) and add the zero-mean detail
+    of another real crop inside most labelled boxes (alpha 0.2-0.8): real surface statistics
+    the renderer lacks (``../shared/notes/sim2real-probe.md``)."""
+    x = image.astype(np.float32)
+    other = real[int(rng.integers(len(real)))].astype(np.float32)
+    if rng.random() < 0.5:
+        other = other[:, ::-1]
+    alpha = rng.uniform(0.05, 0.3)
+    x = (1 - alpha) * x + alpha * other
+    source = real[int(rng.integers(len(real)))].astype(np.float32)
+    detail = source - cv2.GaussianBlur(source, (0, 0), 4.0)
+    H, W = image.shape[:2]
+    for x0, y0, x1, y1 in np.round(boxes).astype(int):
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1 + 1, W), min(y1 + 1, H)
+        if x1 - x0 < 2 or y1 - y0 < 2 or rng.random() > 0.7:
+            continue
+        sy, sx = int(rng.integers(0, H - (y1 - y0) + 1)), int(rng.integers(0, W - (x1 - x0) + 1))
+        patch = detail[sy : sy + y1 - y0, sx : sx + x1 - x0]
+        x[y0:y1, x0:x1] += rng.uniform(0.2, 0.8) * patch
+    return np.clip(x, 0, 255).astype(np.uint8)
+
+
 def make_sample(
-    frame: Frame, layout: Layout, rng: np.random.Generator, augment: Augment | None
+    frame: Frame,
+    layout: Layout,
+    rng: np.random.Generator,
+    augment: Augment | None,
+    real: NDArray[np.uint8] | None = None,
 ) -> dict[str, NDArray]:
-    """One training sample: CHW uint8 image plus all targets."""
+    """One training sample: CHW uint8 image plus all targets (``real``: unlabelled real
+    frames from ``load_real_frames`` for ``Augment.real_blend``)."""
     image, objects, dontcare, P = frame.image, frame.objects, frame.dontcare, frame.P
     W, H = layout.input_width, layout.input_height
     with_3d = True
     if augment is not None:
+        if real is not None and len(real) and rng.random() < augment.real_blend:
+            image = real_blend(image, objects.bbox, real, rng)
+        if rng.random() < augment.photometric:
+            image = photometric_jitter(image, rng)
         if rng.random() < augment.flip:
             image = np.ascontiguousarray(image[:, ::-1])
             objects, P = flip_horizontal(objects, P, W)

@@ -46,8 +46,22 @@ BRANCHES: tuple[Branch, ...] = (
     Branch("sigma_depth", 1, "exp", "3d"),  # sigma^z, metres
     Branch("sigma_offset_3d", 1, "exp", "3d"),  # sigma^uv, feature cells
     Branch("pair_distance", 3, "identity", "pair"),  # k^v = |R(gamma)(c_i - c_j)|, metres
-    Branch("sigma_pair", 1, "exp", "pair"),  # sigma^k, metres
+    Branch("sigma_pair", 3, "exp", "pair"),  # sigma^k per axis of k^v, metres (issue 14)
 )
+
+# sigma_pair channels a model may have: 3 = one sigma per axis of k^v (the default, since the
+# pair head's error along the pair's z axis is ~3x its x error), 1 = the paper's scalar sigma^k.
+PAIR_SIGMA_CHANNELS = (1, 3)
+
+
+def branches_with_pair_sigma(channels: int) -> tuple[Branch, ...]:
+    """The branch list with ``channels`` sigma_pair maps (the paper's scalar when 1)."""
+    if channels not in PAIR_SIGMA_CHANNELS:
+        raise ValueError(f"sigma_pair channels must be one of {PAIR_SIGMA_CHANNELS}")
+    return tuple(
+        Branch(b.name, channels, b.activation, b.group) if b.name == "sigma_pair" else b
+        for b in BRANCHES
+    )
 
 ACTIVATIONS = frozenset({"sigmoid", "inverse_sigmoid_depth", "exp", "identity"})
 
@@ -61,11 +75,13 @@ class Layout:
     down_ratio: int = 4
     classes: tuple[str, ...] = CLASSES
     branches: tuple[Branch, ...] = BRANCHES
-    # Image normalization applied to RGB in [0, 1]: (x - mean) / std.
-    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
-    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    # Image normalization applied to RGB in [0, 1]: (x - mean) / std. EfficientNet-Lite's
+    # (TensorFlow) convention, (x - 127) / 128 in 0-255 units, which its ImageNet weights expect.
+    mean: tuple[float, float, float] = (127 / 255, 127 / 255, 127 / 255)
+    std: tuple[float, float, float] = (128 / 255, 128 / 255, 128 / 255)
     max_objects: int = 64  # top-K kept by the in-graph peak extraction
-    schema_version: int = field(default=1)
+    # 2: TF-Lite normalisation and per-axis sigma_pair (1: ImageNet mean/std, scalar sigma^k)
+    schema_version: int = field(default=2)
 
     def __post_init__(self) -> None:
         if self.input_height % self.down_ratio or self.input_width % self.down_ratio:
@@ -121,6 +137,8 @@ def layout_differences(expected: Layout, found: Layout) -> list[str]:
         diffs.append(f"branch {name!r} unknown to the code")
     for name in exp_branches.keys() & got_branches.keys():
         e, g = exp_branches[name], got_branches[name]
+        if name == "sigma_pair" and g.channels in PAIR_SIGMA_CHANNELS:
+            e = Branch(e.name, g.channels, e.activation, e.group)  # both forms are served
         if e != g:
             diffs.append(
                 f"branch {name!r}: code has {e.channels} ch/{e.activation}, "

@@ -18,8 +18,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from .dataset import Augment, Frame, load_frames, make_sample
-from .layout import Layout, check_compatible
+from .dataset import Augment, Frame, load_frames, load_real_frames, make_sample
+from .layout import Layout, branches_with_pair_sigma, check_compatible
 from .losses import VARIANTS, monopair_loss
 from .network import MonoPairNet, NetworkConfig, normalize
 
@@ -40,6 +40,11 @@ class TrainConfig:
     bf16: bool = True
     augment: Augment = field(default_factory=Augment)
     max_frames: int | None = None
+    # learning-rate factor of the pretrained backbone's layers (the heads and FPN get lr)
+    backbone_lr_scale: float = 1.0
+    # folder of unlabelled real frames for Augment.real_blend (None: no real frames)
+    real_frames: str | None = None
+    pair_sigma_channels: int = 3  # 3: sigma^k per axis of k^v; 1: the paper's scalar
 
     @classmethod
     def from_file(cls, path: str | Path) -> TrainConfig:
@@ -51,15 +56,27 @@ class TrainConfig:
         return cls(**raw)
 
     def layout(self) -> Layout:
-        return Layout(input_height=self.input_size[0], input_width=self.input_size[1])
+        return Layout(
+            input_height=self.input_size[0],
+            input_width=self.input_size[1],
+            branches=branches_with_pair_sigma(self.pair_sigma_channels),
+        )
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 class SampleDataset(Dataset):
-    def __init__(self, frames: list[Frame], layout: Layout, augment: Augment, seed: int) -> None:
+    def __init__(
+        self,
+        frames: list[Frame],
+        layout: Layout,
+        augment: Augment,
+        seed: int,
+        real: np.ndarray | None = None,
+    ) -> None:
         self.frames, self.layout, self.augment, self.seed = frames, layout, augment, seed
+        self.real = real
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -67,7 +84,23 @@ class SampleDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         rng = np.random.default_rng((self.seed, self.epoch, i))
-        return make_sample(self.frames[i], self.layout, rng, self.augment)
+        return make_sample(self.frames[i], self.layout, rng, self.augment, self.real)
+
+
+def param_groups(net: MonoPairNet, cfg: TrainConfig) -> list[dict]:
+    """Trainable parameters: pretrained encoder layers at ``backbone_lr_scale`` x lr, the rest
+    (FPN, heads, any backbone trained from scratch) at lr. Frozen layers are left out."""
+    pretrained = cfg.network.backbone == "effnet_lite0"
+    encoder, rest = [], []
+    for name, p in net.named_parameters():
+        if not p.requires_grad:
+            continue
+        is_encoder = pretrained and name.startswith("backbone.") and ".fpn." not in name
+        (encoder if is_encoder else rest).append(p)
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if encoder:
+        groups.append({"params": encoder, "lr_scale": cfg.backbone_lr_scale})
+    return groups
 
 
 def lr_factor(it: int, total: int, cfg: TrainConfig) -> float:
@@ -106,7 +139,7 @@ def load_network(checkpoint: str | Path) -> tuple[MonoPairNet, dict]:
     check_compatible(
         Layout(input_height=layout.input_height, input_width=layout.input_width), layout
     )
-    net = MonoPairNet(layout, NetworkConfig.from_dict(state["network"]))
+    net = MonoPairNet(layout, NetworkConfig.from_dict(state["network"]), pretrained=False)
     net.load_state_dict(state["model"])
     return net.eval(), state
 
@@ -132,7 +165,10 @@ def train(
         # fx of the training camera in input pixels: the reference for focal correction
         "training_focal": float(np.mean([f.P[0, 0] for f in frames])),
     }
-    dataset = SampleDataset(frames, layout, cfg.augment, cfg.seed)
+    real = load_real_frames(cfg.real_frames, layout, progress) if cfg.real_frames else None
+    if real is not None:
+        data_info["real_frames"] = {"folder": cfg.real_frames, "frames": len(real)}
+    dataset = SampleDataset(frames, layout, cfg.augment, cfg.seed, real)
     loader = DataLoader(
         dataset,
         batch_size=cfg.batch_size,
@@ -143,7 +179,7 @@ def train(
         generator=torch.Generator().manual_seed(cfg.seed),
     )
     net = MonoPairNet(layout, cfg.network).to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.Adam(param_groups(net, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch = 0
     ckpt_path = out / "last.pt"
     if resume and ckpt_path.exists():
@@ -168,7 +204,7 @@ def train(
             for step, batch in enumerate(bar):
                 it = epoch * len(loader) + step
                 for group in opt.param_groups:
-                    group["lr"] = cfg.lr * lr_factor(it, total, cfg)
+                    group["lr"] = cfg.lr * group["lr_scale"] * lr_factor(it, total, cfg)
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                     raw = net(normalize(batch["image"], layout))

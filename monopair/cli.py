@@ -35,6 +35,11 @@ def _synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="rendering processes")
     p.add_argument("--limit", type=int, default=None, help="render only the first N layouts")
+    p.add_argument(
+        "--style", choices=("flat", "textured"), default="flat",
+        help="render style (synth/style.py): flat = style 1, textured = style 2",
+    )  # fmt: skip
+    p.add_argument("--split", default=None, help="with --layouts: only this ImageSets split")
     p.add_argument("--focal", type=float, default=721.5377, help="procedural focal length (px)")
     p.add_argument("--image-size", type=_image_size, default=(1242, 375), help="procedural WxH")
     p.add_argument("--camera-height", type=float, default=1.65, help="procedural, metres")

@@ -24,6 +24,7 @@ from tqdm import tqdm
 from kitti.io import read_calib, read_label
 
 from .render import SceneObject, render_frame
+from .style import STYLE_VERSION
 
 KITTI_SIZE = (1242, 375)  # width, height used for every real layout
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
@@ -35,7 +36,7 @@ def frame_rng(seed: int, frame: str, stream: int = 0) -> np.random.Generator:
 
 
 def render_layout(label_path: Path, calib_path: Path, frame: str, seed: int,
-                  size: tuple[int, int] = KITTI_SIZE) -> np.ndarray:  # fmt: skip
+                  size: tuple[int, int] = KITTI_SIZE, style: str = "flat") -> np.ndarray:  # fmt: skip
     """The rendered BGR image of a real layout (its label rows drawn through its P2)."""
     rows = read_label(label_path)
     P = read_calib(calib_path).camera.P
@@ -45,7 +46,7 @@ def render_layout(label_path: Path, calib_path: Path, frame: str, seed: int,
         if not o.is_dontcare
     ]
     dontcare = [o.bbox for o in rows if o.is_dontcare]
-    image, _, _ = render_frame(P, size, objects, dontcare, frame_rng(seed, frame))
+    image, _, _ = render_frame(P, size, objects, dontcare, frame_rng(seed, frame), style=style)
     return image
 
 
@@ -54,6 +55,7 @@ class LayoutJob:
     root: Path
     out: Path
     seed: int
+    style: str = "flat"
 
     def __call__(self, frame: str) -> str:
         src = self.root / "training"
@@ -61,7 +63,7 @@ class LayoutJob:
         label, calib = src / "label_2" / f"{frame}.txt", src / "calib" / f"{frame}.txt"
         shutil.copyfile(label, dst / "label_2" / f"{frame}.txt")
         shutil.copyfile(calib, dst / "calib" / f"{frame}.txt")
-        image = render_layout(label, calib, frame, self.seed)
+        image = render_layout(label, calib, frame, self.seed, style=self.style)
         cv2.imwrite(str(dst / "image_2" / f"{frame}.png"), image, PNG_PARAMS)
         return frame
 
@@ -85,12 +87,16 @@ def run_pool(job: Callable[[Any], str], frames: Sequence[Any], workers: int, des
 
 
 def synth_layouts(root: Path, out: Path, seed: int = 0, workers: int = 2,
-                  limit: int | None = None) -> list[str]:  # fmt: skip
-    """Render every labelled frame of ``root`` into ``out``; copy labels, calibs, ImageSets."""
+                  limit: int | None = None, style: str = "flat",
+                  frames: Sequence[str] | None = None) -> list[str]:  # fmt: skip
+    """Render the labelled frames of ``root`` (all, or ``frames``) into ``out`` in a render
+    style; copy labels, calibs, ImageSets; record the style in ``out/STYLE``."""
     label_dir = root / "training" / "label_2"
     if not label_dir.is_dir():
         raise FileNotFoundError(f"{label_dir}: no KITTI label directory")
-    frames = sorted(p.stem for p in label_dir.glob("*.txt"))
+    if frames is None:
+        frames = sorted(p.stem for p in label_dir.glob("*.txt"))
+    frames = list(frames)
     if limit is not None:
         frames = frames[:limit]
     prepare_output(out)
@@ -98,7 +104,8 @@ def synth_layouts(root: Path, out: Path, seed: int = 0, workers: int = 2,
     if image_sets.is_dir():
         for split in sorted(image_sets.glob("*.txt")):
             shutil.copyfile(split, out / "ImageSets" / split.name)
-    run_pool(LayoutJob(root, out, seed), frames, workers, "synth layouts")
+    (out / "STYLE").write_text(f"{style} {STYLE_VERSION[style]} seed {seed}\n")
+    run_pool(LayoutJob(root, out, seed, style), frames, workers, f"synth layouts ({style})")
     return frames
 
 
@@ -106,7 +113,12 @@ def main(args: argparse.Namespace) -> int:
     """Handler of ``monopair synth``."""
     out = Path(args.out)
     if args.layouts:
-        frames = synth_layouts(Path(args.layouts), out, args.seed, args.workers, args.limit)
+        split = None
+        if args.split:
+            split = (Path(args.layouts) / "ImageSets" / f"{args.split}.txt").read_text().split()
+        frames = synth_layouts(
+            Path(args.layouts), out, args.seed, args.workers, args.limit, args.style, split
+        )
         print(f"rendered {len(frames)} real layouts into {out}")
         return 0
     from .scene import ProceduralConfig, synth_procedural

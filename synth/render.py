@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .shapes import GLASS, Part, box, frustum, object_parts
+from .style import STYLES, cast_shadows, surface_detail, vignette
 
 FloatArray = NDArray[np.float64]
 
@@ -491,9 +492,11 @@ def _noise_bank(width: int, height: int) -> NDArray[np.int16]:
     return _NOISE[key]
 
 
-def camera_effects(image: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
+def camera_effects(
+    image: NDArray[np.uint8], rng: np.random.Generator, strong: bool = False
+) -> NDArray[np.uint8]:
     """Exposure gain, gamma and white balance (one LUT), lens blur, sensor noise and, for some
-    frames, JPEG compression artefacts."""
+    frames, JPEG compression artefacts; ``strong`` widens blur, noise and JPEG (style 2)."""
     gain = rng.uniform(0.75, 1.25)
     gamma = rng.uniform(0.8, 1.25)
     balance = rng.uniform(0.93, 1.07, 3)
@@ -505,11 +508,11 @@ def camera_effects(image: NDArray[np.uint8], rng: np.random.Generator) -> NDArra
     height, width = image.shape[:2]
     bank = _noise_bank(width, height)
     oy, ox = rng.integers(0, _NOISE_PAD, 2)
-    amp = int(rng.integers(2, 8))  # noise std = 16 * amp / 32 = 1..3.5 grey levels
+    amp = int(rng.integers(2, 16 if strong else 8))  # std = 16 * amp / 32 = 1..3.5 (7.5) grey
     noise = (bank[oy : oy + height, ox : ox + width] * amp) >> 5
     out = cv2.add(out, noise, dtype=cv2.CV_8U)
-    if rng.random() < 0.3:
-        quality = int(rng.integers(50, 90))
+    if rng.random() < (0.6 if strong else 0.3):
+        quality = int(rng.integers(30 if strong else 50, 90))
         ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, quality])
         decoded = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
         if decoded is not None:
@@ -569,9 +572,12 @@ def render_frame(
     rng: np.random.Generator,
     ground: Ground | None = None,
     effects: bool = True,
+    style: str = "flat",
 ) -> tuple[NDArray[np.uint8], NDArray[np.uint16], list[PlacedMesh]]:
-    """Render one frame; returns the BGR image, the object-id buffer and the placed meshes of
-    ``objects`` (in the given order, for silhouettes)."""
+    """Render one frame in a ``synth.style`` style; returns the BGR image, the object-id
+    buffer and the placed meshes of ``objects`` (in the given order, for silhouettes)."""
+    if style not in STYLES:
+        raise ValueError(f"unknown render style {style!r}; choose from {STYLES}")
     width, height = size
     P = np.asarray(P, dtype=np.float64)
     if ground is None:
@@ -583,6 +589,9 @@ def render_frame(
     draw_background(image, P, background_parts(ground, rng, keep_clear), haze)
     for b in dontcare:
         draw_dontcare(image, b, rng)
+    textured = style == "textured"
+    if textured:
+        cast_shadows(image, P, [footprint(o) for o in objects], rng)
     centre = camera_centre(P)
     placed = [
         place(
@@ -597,6 +606,15 @@ def render_frame(
     ]
     for k in sorted(range(len(objects)), key=lambda i: -placed[i].distance):
         draw_mesh(image, ids, placed[k], P, objects[k].object_id)
+    if textured:
+        image = vignette(surface_detail(image, ids, rng), rng)
     if effects:
-        image = camera_effects(image, rng)
+        image = camera_effects(image, rng, strong=textured)
     return image, ids, placed
+
+
+def footprint(obj: SceneObject) -> FloatArray:
+    """The 4 bottom corners (camera frame) of an object's 3D box."""
+    _, w, l = obj.dims
+    local = np.array([[l, 0, w], [l, 0, -w], [-l, 0, -w], [-l, 0, w]], dtype=np.float64) / 2
+    return local @ rotation_matrix(obj.rotation_y).T + np.asarray(obj.location, np.float64)
