@@ -7,7 +7,11 @@ row) and on ("MonoPair"), then evaluates with the official-rules evaluator:
 - Table 2: Car AP40, BEV and 3D at IoU 0.5 and 0.7, easy/moderate/hard, plus runtime;
 - Table 6: val frames grouped by ground-truth pair count (0-1, 2-4, 5-8, 9-), Car AP40 BEV
   and 3D at IoU 0.7, moderate, refinement off vs on;
-- Pedestrian and Cyclist: AP40 BEV and 3D at IoU 0.5 and 0.25.
+- Pedestrian and Cyclist: AP40 BEV and 3D at IoU 0.5 and 0.25;
+- with ``--real ROOT`` (a labelled set of real photographs, e.g. ``../shared/kitti_real_dev``),
+  the same model on the real frames beside the rendered ones: Car 2D AP40@0.7, BEV and 3D
+  @0.5 (moderate), refinement off and on, and false positives per frame at the service's
+  default score threshold. Real frames are only measured here, never trained or tuned on.
 """
 
 from __future__ import annotations
@@ -29,6 +33,77 @@ from monopair.pipeline import Detector, PipelineOptions, to_kitti_objects
 from solver.refine import refine
 
 PAIR_GROUPS = ((0, 1), (2, 4), (5, 8), (9, 10**6))
+# Labels a detection of a class may overlap without being a false positive (the devkit's
+# neighbouring classes, plus DontCare regions).
+ALLOWED_OVERLAP = {
+    "Car": ("Car", "Van", "DontCare"),
+    "Pedestrian": ("Pedestrian", "Person_sitting", "DontCare"),
+    "Cyclist": ("Cyclist", "DontCare"),
+}
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 4) x (M, 4) 2D IoU."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area = lambda x: np.prod(x[:, 2:] - x[:, :2], axis=1)  # noqa: E731
+    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
+
+
+def false_positives(gt: list[KittiObject], pred: list[KittiObject], threshold: float) -> int:
+    """Detections scoring >= threshold that overlap no label of their class (or a neighbour
+    class or DontCare) at 2D IoU >= 0.5."""
+    count = 0
+    for det in pred:
+        if det.score < threshold:
+            continue
+        boxes = [g.bbox for g in gt if g.type in ALLOWED_OVERLAP.get(det.type, (det.type,))]
+        if not boxes or _box_iou(np.array([det.bbox]), np.array(boxes)).max() < 0.5:
+            count += 1
+    return count
+
+
+def real_report(root: Path, detector: Detector, threshold: float, default_threshold: float) -> dict:
+    """The model on labelled real frames: Car AP40 (2D@0.7, BEV/3D@0.5) and FP per frame."""
+    ds = KittiDataset(root)
+    frames = ds.frames(None)
+    off, on, _ = run_detector(ds, frames, detector, threshold)
+    gt = {f: ds.label(f) for f in frames}
+    out: dict = {"frames": len(frames), "default_score_threshold": default_threshold}
+    for name, pred in (("off", off), ("on", on)):
+        rep = evaluate_kitti(gt, pred, frames)["Car"]
+        fps = [false_positives(gt[f], pred[f], default_threshold) for f in frames]
+        out[name] = {
+            "car_2d_ap40_0.7": rep["strict"]["bbox"]["AP40"],
+            "car_bev_ap40_0.5": rep["loose"]["bev"]["AP40"],
+            "car_3d_ap40_0.5": rep["loose"]["3d"]["AP40"],
+            "fp_per_frame": float(np.mean(fps)),
+        }
+    return out
+
+
+def real_table(rendered_off: dict, rendered_on: dict, real: dict) -> str:
+    """Rendered val beside the real frames, Car AP40 moderate."""
+    lines = [
+        "| data | refinement | Car 2D@0.7 M | Car BEV@0.5 M | Car 3D@0.5 M | Car 3D@0.7 M | FP/frame |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, rep in (("off", rendered_off), ("on", rendered_on)):
+        car = rep["Car"]
+        lines.append(
+            f"| rendered val | {name} | {car['strict']['bbox']['AP40'][1]:.2f} | "
+            f"{car['loose']['bev']['AP40'][1]:.2f} | {car['loose']['3d']['AP40'][1]:.2f} | "
+            f"{car['strict']['3d']['AP40'][1]:.2f} | |"
+        )
+    for name in ("off", "on"):
+        r = real[name]
+        lines.append(
+            f"| real ({real['frames']} frames) | {name} | {r['car_2d_ap40_0.7'][1]:.2f} | "
+            f"{r['car_bev_ap40_0.5'][1]:.2f} | {r['car_3d_ap40_0.5'][1]:.2f} | | "
+            f"{r['fp_per_frame']:.2f} |"
+        )
+    return "\n".join(lines)
 
 
 def run_detector(ds: KittiDataset, frames: list[str], detector: Detector, threshold: float):
@@ -129,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--limit", type=int, default=None, help="first N frames only")
     parser.add_argument("--score-threshold", type=float, default=0.1)
     parser.add_argument("--json", default=None, help="write all reports here")
+    parser.add_argument(
+        "--real", default=None, help="labelled real KITTI frames to report beside (e.g. ../shared/kitti_real_dev)"
+    )
     args = parser.parse_args(argv)
 
     ds = KittiDataset(Path(args.data))
@@ -156,6 +234,12 @@ def main(argv: list[str] | None = None) -> int:
     print(table6(groups))
     print("\n## Pedestrian and Cyclist AP40\n")
     print(ped_cyc(report_off, report_on))
+    real = None
+    if args.real:
+        default = PipelineOptions().score_threshold
+        real = real_report(Path(args.real), detector, args.score_threshold, default)
+        print(f"\n## Rendered {args.split} beside real photographs (Car AP40 moderate)\n")
+        print(real_table(report_off, report_on, real))
     if args.json:
         Path(args.json).write_text(
             json.dumps(
@@ -168,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
                     "by_pair_count": {
                         k: {"frames": n, "off": a, "on": b} for k, (a, b, n) in groups.items()
                     },
+                    "real": real,
                     "median_per_frame": {
                         k: float(np.median(v)) for k, v in times.items()
                     },  # ms, or counts

@@ -16,7 +16,7 @@ from . import geometry
 from .layout import Layout
 from .pairs import match_pairs
 from .targets import decode_orientation
-from .types import Calibration, Detections, PairConstraints
+from .types import Calibration, Detections, PairConstraints, sigma_per_axis
 
 PEAK_SCORES = "peak_scores"
 PEAK_INDICES = "peak_indices"
@@ -144,6 +144,6 @@ def decode_pairs(
     pairs, mid = pairs[inside], mid[inside]
     pos = mid[:, 1] * W + mid[:, 0]
     distance = _gather(outputs, "pair_distance", pos)
-    sigma = _gather(outputs, "sigma_pair", pos)[:, 0]
-    ok = np.all(np.isfinite(distance), axis=1) & np.isfinite(sigma) & (sigma > 0)
+    sigma = sigma_per_axis(_gather(outputs, "sigma_pair", pos), len(pos))  # (M, 3)
+    ok = np.all(np.isfinite(distance), axis=1) & np.all(np.isfinite(sigma) & (sigma > 0), axis=1)
     return PairConstraints(pairs[ok, 0], pairs[ok, 1], distance[ok], sigma[ok])

@@ -120,9 +120,21 @@ _ARRAY_FIELDS = (
 )  # fmt: skip
 
 
+def sigma_per_axis(sigma: NDArray, n: int) -> NDArray[np.float64]:
+    """sigma^k as (n, 3): one value per axis of k^v; a scalar per pair (the paper's, (n,) or
+    (n, 1)) applies to all three axes."""
+    if n == 0:
+        return np.zeros((0, 3))
+    values = np.asarray(sigma, dtype=np.float64).reshape(n, -1)
+    if values.shape[1] not in (1, 3):
+        raise ValueError(f"sigma^k must be (M,) or (M, 3), got {np.shape(sigma)}")
+    return np.array(np.broadcast_to(values, (n, 3)))
+
+
 @dataclass(frozen=True)
 class PairConstraints:
-    """M pair constraints between detections i and j: predicted k~^v (M, 3) and sigma^k (M,)."""
+    """M pair constraints between detections i and j: predicted k~^v (M, 3) and sigma^k,
+    (M, 3) per axis of k^v, or (M,) for the paper's scalar (see ``sigma_per_axis``)."""
 
     i: NDArray[np.int64]
     j: NDArray[np.int64]

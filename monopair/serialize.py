@@ -6,6 +6,7 @@ import math
 from dataclasses import asdict
 
 from kitti.io import format_label_line
+from models.types import sigma_per_axis
 
 from .pipeline import DetectionResult, to_kitti_objects
 
@@ -47,12 +48,13 @@ def result_to_dict(result: DetectionResult, classes: tuple[str, ...]) -> dict:
             }
         )
     p = result.pairs
+    sigma_k = sigma_per_axis(p.sigma, len(p))
     pairs = [
         {
             "i": int(p.i[m]),
             "j": int(p.j[m]),
             "k": [_r(v) for v in p.distance[m]],
-            "sigma_k": _r(p.sigma[m]),
+            "sigma_k": [_r(v) for v in sigma_k[m]],
         }
         for m in range(len(p))
     ]

@@ -119,7 +119,10 @@ class PairOut(_Strict):
     i: int
     j: int
     k: list[float] = Field(description="predicted pair distance k~^v (m), paper eq. 3")
-    sigma_k: float
+    sigma_k: list[float] = Field(
+        description="sigma^k (m) per axis of k~^v (x, y, z of the pair's local frame); a "
+        "model with the paper's scalar sigma^k repeats it"
+    )
 
 
 class ImageSize(_Strict):

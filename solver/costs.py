@@ -87,6 +87,36 @@ def _scatter_jacobian(
     return J.reshape(n_rows * 3, n_vertices * 3)
 
 
+def cauchy_edges(
+    r: FloatArray, J: FloatArray | None, c2: FloatArray
+) -> tuple[FloatArray, FloatArray | None]:
+    """Per-edge Cauchy loss folded into the residuals: each edge's 3 residuals r_e become
+    g(s) r_e with s = |r_e|^2 and g = sqrt(rho(s) / s), rho(s) = c^2 log(1 + s / c^2), so the
+    squared norm is exactly rho(s); the Jacobian is the exact (g I + 2 g'(s) r_e r_e^T) J_e.
+    One stacked cost can then be robust per pair (Ceres' LossFunction acts per block)."""
+    M = c2.shape[0]
+    re = r.reshape(M, 3)
+    s = np.einsum("ij,ij->i", re, re)
+    x = s / c2
+    small = x < 1e-8
+    safe = np.where(small, 1.0, x)
+    rho_over_s = np.where(small, 1.0 - 0.5 * x, np.log1p(safe) / safe)  # rho(s) / s
+    g = np.sqrt(rho_over_s)
+    # g' = (rho'(s) s - rho(s)) / (2 g s^2), rho' = 1 / (1 + x); series -1 / (4 c^2) near 0
+    dg = np.where(
+        small,
+        -0.25 / c2,
+        (1.0 / (1.0 + safe) - rho_over_s) / (2.0 * g * np.where(small, 1.0, s)),
+    )
+    out = (g[:, None] * re).reshape(-1)
+    if J is None:
+        return out, None
+    Je = J.reshape(M, 3, -1)
+    rJ = np.einsum("ia,iak->ik", re, Je)
+    Jt = g[:, None, None] * Je + 2.0 * dg[:, None, None] * re[:, :, None] * rJ[:, None, :]
+    return out, Jt.reshape(3 * M, -1)
+
+
 class PairDistanceCost(pyceres.CostFunction):
     """Pair residuals sqrt(1/sigma^k_ij) (k~^v_ij - |R(gamma_ij)(c_i - c_j)|), 3 per pair.
 
@@ -106,13 +136,21 @@ class PairDistanceCost(pyceres.CostFunction):
         distance: ArrayLike,
         sigma: ArrayLike,
         vertices_per_block: Sequence[int],
+        robust_scale: float | None = None,
     ) -> None:
         super().__init__()
         self.P = np.asarray(P, dtype=np.float64)
         self.edge_i = np.asarray(edge_i, dtype=np.int64).reshape(-1)
         self.edge_j = np.asarray(edge_j, dtype=np.int64).reshape(-1)
         self.distance = np.asarray(distance, dtype=np.float64).reshape(-1, 3)
-        self.sqrt_weight = np.repeat(np.sqrt(1.0 / np.asarray(sigma, np.float64).reshape(-1)), 3)
+        sigma3 = np.broadcast_to(
+            np.asarray(sigma, np.float64).reshape(self.edge_i.shape[0], -1),
+            (self.edge_i.shape[0], 3),
+        )
+        self.sqrt_weight = np.sqrt(1.0 / sigma3).reshape(-1)
+        # Cauchy scale per edge, squared: the edge's s = |r_w|^2 when every axis is off by
+        # robust_scale sigmas (s = robust_scale^2 sum_a sigma_a with W = 1/sigma).
+        self.cauchy_c2 = None if robust_scale is None else robust_scale**2 * sigma3.sum(axis=1)
         self.n_vertices = int(sum(vertices_per_block))
         self._cols = np.cumsum([0, *(3 * n for n in vertices_per_block)])
         edges = np.arange(self.edge_i.shape[0])
@@ -127,10 +165,14 @@ class PairDistanceCost(pyceres.CostFunction):
             self.P, x[self.edge_i], x[self.edge_j], self.distance, jacobian
         )
         rw = self.sqrt_weight * r.reshape(-1)
-        if J_i is None or J_j is None:
-            return rw, None
-        J = _scatter_jacobian(self.n_vertices, self._rows, self._vertex, np.concatenate([J_i, J_j]))
-        return rw, self.sqrt_weight[:, None] * J
+        J = None
+        if J_i is not None and J_j is not None:
+            blocks = np.concatenate([J_i, J_j])
+            J = _scatter_jacobian(self.n_vertices, self._rows, self._vertex, blocks)
+            J = self.sqrt_weight[:, None] * J
+        if self.cauchy_c2 is not None:
+            return cauchy_edges(rw, J, self.cauchy_c2)
+        return rw, J
 
     def Evaluate(  # noqa: N802 (the pyceres override name)
         self,

@@ -16,7 +16,7 @@ import numpy as np
 import pyceres
 from numpy.typing import NDArray
 
-from models.types import Detections, PairConstraints
+from models.types import Detections, PairConstraints, sigma_per_axis
 
 from .costs import PairDistanceCost, location_prior, location_residuals, pair_residuals
 from .uncertainty import propagate_covariance
@@ -46,8 +46,9 @@ class PairGraph:
     edge_i: IntArray  # (M,) vertex index
     edge_j: IntArray  # (M,) vertex index
     distance: FloatArray  # (M, 3) predicted k~^v
-    sigma_k: FloatArray  # (M,) m
+    sigma_k: FloatArray  # (M, 3) m, per axis of k^v
     dropped_pairs: int  # constraints left out (non-finite, sigma <= 0, bad or equal indices)
+    gated_pairs: int = 0  # valid constraints left out as implausible (``gate_pairs``)
 
     @property
     def n_vertices(self) -> int:
@@ -62,24 +63,77 @@ def valid_pair_mask(pairs: PairConstraints, n_detections: int) -> NDArray[np.boo
     """Pairs usable as edges: indices in range and distinct, finite distance, finite sigma > 0."""
     i, j = np.asarray(pairs.i).reshape(-1), np.asarray(pairs.j).reshape(-1)
     distance = np.asarray(pairs.distance, np.float64).reshape(-1, 3)
-    sigma = np.asarray(pairs.sigma, np.float64).reshape(-1)
-    if not (i.shape[0] == j.shape[0] == distance.shape[0] == sigma.shape[0]):
+    raw_sigma = np.asarray(pairs.sigma, np.float64)
+    if not (i.shape[0] == j.shape[0] == distance.shape[0] == raw_sigma.shape[0]):
         raise ValueError(
             f"pair arrays disagree: i {i.shape}, j {j.shape}, distance {distance.shape}, "
-            f"sigma {sigma.shape}"
+            f"sigma {raw_sigma.shape}"
         )
+    sigma = sigma_per_axis(raw_sigma, i.shape[0])
     in_range = (i >= 0) & (i < n_detections) & (j >= 0) & (j < n_detections) & (i != j)
     with np.errstate(invalid="ignore"):
-        return in_range & np.all(np.isfinite(distance), axis=1) & np.isfinite(sigma) & (sigma > 0)
+        good_sigma = np.all(np.isfinite(sigma) & (sigma > 0), axis=1)
+        return in_range & np.all(np.isfinite(distance), axis=1) & good_sigma
 
 
-def build_graph(detections: Detections, pairs: PairConstraints, P: FloatArray) -> PairGraph:
+def gate_pairs(
+    detections: Detections, pairs: PairConstraints, P: FloatArray, keep: NDArray[np.bool_],
+    chi2: float,
+) -> NDArray[np.bool_]:  # fmt: skip
+    """Of the ``keep`` pairs, those whose residual at the network's own (u, v, z) is plausible:
+    d^2 = r^T C^-1 r <= ``chi2`` with C = diag(sigma_k^2) + J_i S_i J_i^T + J_j S_j J_j^T,
+    S = diag(sigma_uv^2, sigma_uv^2, sigma_z^2) (r, J_i, J_j from ``pair_residuals``).
+    3 degrees of freedom: 14.16 keeps 99.73% of consistent pairs (a 3-sigma gate)."""
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return keep
+    i = np.asarray(pairs.i, np.int64).reshape(-1)[idx]
+    j = np.asarray(pairs.j, np.int64).reshape(-1)[idx]
+    obs = np.concatenate(
+        [
+            np.asarray(detections.center_uv, np.float64).reshape(-1, 2),
+            np.asarray(detections.depth, np.float64).reshape(-1, 1),
+        ],
+        axis=1,
+    )
+    var = np.stack(
+        [np.asarray(detections.sigma_uv, np.float64)] * 2
+        + [np.asarray(detections.sigma_depth, np.float64)],
+        axis=1,
+    ) ** 2
+    distance = np.asarray(pairs.distance, np.float64).reshape(-1, 3)[idx]
+    sigma_k = sigma_per_axis(pairs.sigma, len(keep))[idx]
+    with np.errstate(all="ignore"):
+        r, J_i, J_j = pair_residuals(P, obs[i], obs[j], distance)
+        assert J_i is not None and J_j is not None
+        C = np.einsum("mab,mb,mcb->mac", J_i, var[i], J_i)
+        C += np.einsum("mab,mb,mcb->mac", J_j, var[j], J_j)
+        C[:, np.arange(3), np.arange(3)] += sigma_k**2
+        try:
+            d2 = np.einsum("ma,ma->m", r, np.linalg.solve(C, r[:, :, None])[:, :, 0])
+        except np.linalg.LinAlgError:
+            return keep
+    with np.errstate(invalid="ignore"):
+        sane = np.all(np.isfinite(obs) & np.isfinite(var), axis=1) & (obs[:, 2] > 0)
+        sane &= np.all(var > 0, axis=1)
+    out = keep.copy()
+    # pairs of bad vertex inputs are left to refine's own checks (it returns the input)
+    out[idx] = ~(d2 > chi2) | ~(sane[i] & sane[j])
+    return out
+
+
+def build_graph(
+    detections: Detections, pairs: PairConstraints, P: FloatArray, gate_chi2: float | None = None
+) -> PairGraph:
     """The pair graph: valid pairs become edges, the detections they join become vertices.
 
-    Vertex observations are (center_uv, depth) with sigma_uv and sigma_depth; nothing is
-    copied by reference, so the problem never writes into the caller's arrays.
+    With ``gate_chi2`` pairs implausible under the uncertainties are left out too
+    (``gate_pairs``). Vertex observations are (center_uv, depth) with sigma_uv and
+    sigma_depth; nothing is copied by reference, so the problem never writes into the
+    caller's arrays.
     """
-    keep = valid_pair_mask(pairs, len(detections))
+    valid = valid_pair_mask(pairs, len(detections))
+    keep = valid if gate_chi2 is None else gate_pairs(detections, pairs, P, valid, gate_chi2)
     i = np.asarray(pairs.i, np.int64).reshape(-1)[keep]
     j = np.asarray(pairs.j, np.int64).reshape(-1)[keep]
     index = np.unique(np.concatenate([i, j]))
@@ -99,8 +153,9 @@ def build_graph(detections: Detections, pairs: PairConstraints, P: FloatArray) -
         edge_i=np.searchsorted(index, i).astype(np.int64),
         edge_j=np.searchsorted(index, j).astype(np.int64),
         distance=np.asarray(pairs.distance, np.float64).reshape(-1, 3)[keep],
-        sigma_k=np.asarray(pairs.sigma, np.float64).reshape(-1)[keep],
-        dropped_pairs=int((~keep).sum()),
+        sigma_k=sigma_per_axis(pairs.sigma, len(keep))[keep],
+        dropped_pairs=int((~valid).sum()),
+        gated_pairs=int((valid & ~keep).sum()),
     )
 
 
@@ -140,8 +195,11 @@ def build_problem(
     graph: PairGraph,
     formulation: Formulation = Formulation.VECTORISED,
     min_depth: float = 0.1,
+    robust_scale: float | None = None,
 ) -> GraphProblem:
-    """The Ceres problem of ``graph``, started at the observations, with z >= ``min_depth``.
+    """The Ceres problem of ``graph``, started at the observations, with z >= ``min_depth``;
+    with ``robust_scale`` each pair's residuals get a Cauchy loss that starts to discount a
+    pair once it is off by about that many sigmas on every axis.
 
     An observed depth below ``min_depth`` starts at the bound (the prior still pulls
     towards the observation).
@@ -156,8 +214,9 @@ def build_problem(
         terms.append((location_prior(graph.observed, graph.sigma_uv, graph.sigma_z), [0]))
         if graph.n_edges:
             cost = PairDistanceCost(
-                graph.P, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n]
-            )
+                graph.P, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n],
+                robust_scale,
+            )  # fmt: skip
             terms.append((cost, [0]))
     else:
         blocks = [row.copy() for row in start]
@@ -168,8 +227,9 @@ def build_problem(
         for e in range(graph.n_edges):
             a, b = int(graph.edge_i[e]), int(graph.edge_j[e])
             cost = PairDistanceCost(
-                graph.P, [0], [1], graph.distance[e], graph.sigma_k[e : e + 1], [1, 1]
-            )
+                graph.P, [0], [1], graph.distance[e], graph.sigma_k[e : e + 1], [1, 1],
+                robust_scale,
+            )  # fmt: skip
             terms.append((cost, [a, b]))
     problem = pyceres.Problem()
     for cost, block_ids in terms:
@@ -265,7 +325,7 @@ def posterior_covariance(graph: PairGraph, vertices: FloatArray) -> tuple[FloatA
     J = raw_jacobian(graph, vertices)
     sigma = np.concatenate(
         [
-            np.repeat(graph.sigma_k, 3),
+            graph.sigma_k.reshape(-1),
             np.stack([graph.sigma_uv, graph.sigma_uv, graph.sigma_z], axis=1).reshape(-1),
         ]
     )

@@ -43,6 +43,12 @@ class RefineOptions:
     max_shift_m: float = 5.0
     max_shift_fraction: float = 0.5
     max_shift_sigmas: float = 3.0
+    # Robustness against a bad pair (None switches each off: the paper's plain least squares).
+    # gate_chi2: leave out pairs whose residual at the network's own estimates is implausible
+    # under the uncertainties (3 dof; 14.16 = 3 sigma). robust_scale: Cauchy loss per pair,
+    # discounting it beyond about that many sigmas per axis.
+    gate_chi2: float | None = 14.16
+    robust_scale: float | None = 2.0
 
     def __post_init__(self) -> None:
         if not self.min_depth > 0:
@@ -66,6 +72,7 @@ class RefineSummary:
     vertices: int
     pairs: int
     dropped_pairs: int
+    gated_pairs: int  # valid pairs left out as implausible (RefineOptions.gate_chi2)
     solve_time_s: float  # Ceres only, wall clock
     solve_cpu_s: float  # Ceres only, this thread's CPU time
     total_time_s: float  # the whole refine call, wall clock
@@ -99,18 +106,18 @@ def refine(
         message = f"detections lack {', '.join(missing)}"
         return detections, _summary(None, start, message, dropped=len(pairs))
     try:
-        graph = build_graph(detections, pairs, calib.P)
+        graph = build_graph(detections, pairs, calib.P, options.gate_chi2)
     except ValueError as exc:  # pair arrays of different lengths
         return detections, _summary(None, start, str(exc), dropped=len(pairs))
     if graph.n_edges == 0:
-        message = f"no usable pairs ({graph.dropped_pairs} dropped)"
+        message = f"no usable pairs ({graph.dropped_pairs} dropped, {graph.gated_pairs} gated)"
         return detections, _summary(graph, start, message)
     bad = _invalid_vertices(graph, detections)
     if bad.size:
         message = f"non-finite or non-positive inputs for detections {bad.tolist()}"
         return detections, _summary(graph, start, message)
 
-    problem = build_problem(graph, options.formulation, options.min_depth)
+    problem = build_problem(graph, options.formulation, options.min_depth, options.robust_scale)
     ceres_options = solver_options(
         options.max_iterations,
         options.function_tolerance,
@@ -160,6 +167,7 @@ def _summary(
         vertices=graph.n_vertices if graph else 0,
         pairs=graph.n_edges if graph else 0,
         dropped_pairs=graph.dropped_pairs if graph else dropped,
+        gated_pairs=graph.gated_pairs if graph else 0,
         solve_time_s=result.solve_time_s if result else 0.0,
         solve_cpu_s=result.solve_cpu_s if result else 0.0,
         total_time_s=time.perf_counter() - start,

@@ -19,7 +19,7 @@ from models.geometry import (
 from models.pairs import match_pairs
 from models.types import Calibration, Detections, PairConstraints
 from solver import Formulation, RefineOptions, backproject_jacobian, location_sigma, refine
-from solver.costs import pair_residuals
+from solver.costs import PairDistanceCost, pair_residuals
 from solver.problem import build_graph, build_problem
 
 # KITTI 000000's P2, with a made-up skew so P[0, 1] is exercised too.
@@ -31,6 +31,7 @@ P2 = np.array(
     ]
 )
 CALIB = Calibration(P2)
+PLAIN = RefineOptions(gate_chi2=None, robust_scale=None)  # the paper's plain least squares
 
 
 def _numeric_jacobian(f, x, h=1e-6):
@@ -220,7 +221,7 @@ def test_exact_observations_stay_put():
 @pytest.mark.parametrize("seed", [6, 7, 8])
 def test_scipy_least_squares_reaches_the_same_optimum(seed):
     _, det, pairs = _scene(seed, n=10)
-    out, summary = refine(det, pairs, CALIB)
+    out, summary = refine(det, pairs, CALIB, PLAIN)
     paired = np.unique(np.concatenate([pairs.i, pairs.j]))
     assert paired.size == len(det)  # every car is in a pair here: x is all of them
     obs = np.concatenate([det.center_uv, det.depth[:, None]], axis=1).reshape(-1)
@@ -434,6 +435,74 @@ def test_depth_near_zero_stays_positive():
 def test_an_absurd_jump_is_refused():
     det = _detections([[600.0, 200.0, 20.0], [700.0, 200.0, 21.0]], 1.0, 0.5)
     absurd = PairConstraints(np.r_[0], np.r_[1], np.array([[0.5, 0.1, 300.0]]), np.r_[1e-6])
-    out, summary = refine(det, absurd, CALIB)
+    out, summary = refine(det, absurd, CALIB, PLAIN)
     assert summary.attempted and not summary.usable and "jumps" in summary.message
     assert out is det
+
+
+def test_cauchy_folding_matches_the_loss_and_its_jacobian():
+    """The per-edge Cauchy residuals square to rho(s) and their Jacobian is exact."""
+    _, det, pairs = _scene(21, n=6)
+    graph = build_graph(det, pairs, P2)
+    robust = PairDistanceCost(
+        P2, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [graph.n_vertices], 2.0
+    )
+    plain = PairDistanceCost(
+        P2, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [graph.n_vertices]
+    )
+    x = graph.observed + np.random.default_rng(0).normal(0, [3.0, 3.0, 2.0], graph.observed.shape)
+    r_plain, _ = plain.weighted(x, False)
+    r_rob, J = robust.weighted(x, True)
+    s = (r_plain.reshape(-1, 3) ** 2).sum(axis=1)
+    c2 = 4.0 * graph.sigma_k.sum(axis=1)
+    np.testing.assert_allclose((r_rob.reshape(-1, 3) ** 2).sum(axis=1), c2 * np.log1p(s / c2))
+    eps, flat = 1e-6, x.reshape(-1)
+    numeric = np.stack(
+        [
+            (robust.weighted((flat + eps * e).reshape(-1, 3), False)[0]
+             - robust.weighted((flat - eps * e).reshape(-1, 3), False)[0]) / (2 * eps)
+            for e in np.eye(flat.size)
+        ],
+        axis=1,
+    )  # fmt: skip
+    np.testing.assert_allclose(J, numeric, atol=1e-6, rtol=1e-5)
+
+
+def test_one_corrupted_pair_leaves_the_other_objects_in_place():
+    """A pair whose k~ is 8 m off sideways must not drag the objects: with gating (and the
+    robust loss) the result is the graph without that pair; plain least squares is dragged,
+    and the robust loss alone limits the damage."""
+    _, det, pairs = _scene(22, n=8)
+    rest = np.arange(1, len(pairs))
+    without = PairConstraints(pairs.i[rest], pairs.j[rest], pairs.distance[rest], pairs.sigma[rest])
+    reference, _ = refine(det, without, CALIB)
+    distance = pairs.distance.copy()
+    distance[0, 0] += 8.0
+    corrupted = PairConstraints(pairs.i, pairs.j, distance, pairs.sigma)
+    out, summary = refine(det, corrupted, CALIB)
+    assert summary.usable and summary.gated_pairs == 1
+    np.testing.assert_allclose(out.location, reference.location, atol=1e-9)
+    dragged, _ = refine(det, corrupted, CALIB, PLAIN)
+    robust_only, _ = refine(det, corrupted, CALIB, replace(PLAIN, robust_scale=2.0))
+    plain_ref, _ = refine(det, without, CALIB, PLAIN)
+    dragged_shift = np.linalg.norm(dragged.location - plain_ref.location, axis=1).max()
+    robust_shift = np.linalg.norm(robust_only.location - plain_ref.location, axis=1).max()
+    assert dragged_shift > 1.0
+    assert robust_shift < 0.5 * dragged_shift
+
+
+def test_sigma_per_axis_weights_each_axis():
+    """A pair that disagrees with the depths along its z axis moves them when its sigma^k is
+    one scalar, and leaves them when its z sigma says k_z is vague."""
+    det = _detections([[500.0, 200.0, 20.0], [700.0, 200.0, 20.0]], 1.0, 1.0)
+    k = pair_distance(
+        backproject(P2, det.center_uv[:1, 0], det.center_uv[:1, 1], det.depth[:1]),
+        backproject(P2, det.center_uv[1:, 0], det.center_uv[1:, 1], det.depth[1:]),
+    ) + np.array([[0.0, 0.0, 4.0]])
+    per_axis = PairConstraints(np.r_[0], np.r_[1], k, np.array([[0.05, 0.05, 1e3]]))
+    scalar = PairConstraints(np.r_[0], np.r_[1], k, np.r_[0.05])
+    out, summary = refine(det, per_axis, CALIB, PLAIN)
+    both, _ = refine(det, scalar, CALIB, PLAIN)
+    assert summary.usable
+    np.testing.assert_allclose(out.depth, det.depth, atol=0.05)
+    assert abs(np.diff(both.depth)[0]) > 1.0
