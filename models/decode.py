@@ -7,7 +7,8 @@ each branch's activation and may also provide the heatmap peaks (``peak_scores``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,6 +24,35 @@ PEAK_INDICES = "peak_indices"
 
 
 @dataclass(frozen=True)
+class SigmaScale:
+    """Calibration factors of the network's sigmas (fitted on train frames by
+    ``monopair calibrate`` so that 1 sigma covers ~68% of errors; stored in the ONNX metadata):
+    sigma_z, sigma_uv, sigma^k per axis, and the refined objects' posterior location sigma."""
+
+    depth: float = 1.0
+    offset_3d: float = 1.0
+    pair: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    location: float = 1.0
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> SigmaScale:
+        raw = json.loads(text)
+        scale = cls(
+            depth=float(raw["depth"]),
+            offset_3d=float(raw["offset_3d"]),
+            pair=tuple(float(v) for v in raw["pair"]),  # type: ignore[arg-type]
+            location=float(raw["location"]),
+        )
+        values = [scale.depth, scale.offset_3d, *scale.pair, scale.location]
+        if len(scale.pair) != 3 or not all(np.isfinite(v) and v > 0 for v in values):
+            raise ValueError(f"sigma scales must be positive and finite, got {raw}")
+        return scale
+
+
+@dataclass(frozen=True)
 class DecodeConfig:
     score_threshold: float = 0.3
     max_detections: int = 50
@@ -33,6 +63,7 @@ class DecodeConfig:
     # Only detections at least this confident take part in pairs (and so in the refinement);
     # low-score detections (kept for recall) would otherwise pull real objects around.
     pair_score_threshold: float = 0.0
+    sigma_scale: SigmaScale = SigmaScale()
 
 
 def find_peaks(heatmap: NDArray[np.float32], k: int) -> tuple[NDArray, NDArray]:
@@ -84,8 +115,8 @@ def decode(
     off3d = _gather(outputs, "offset_3d", pos)
     dims = _gather(outputs, "dimensions", pos)
     rot = _gather(outputs, "orientation", pos)
-    sigma_z = _gather(outputs, "sigma_depth", pos)[:, 0]
-    sigma_uv = _gather(outputs, "sigma_offset_3d", pos)[:, 0]
+    sigma_z = _gather(outputs, "sigma_depth", pos)[:, 0] * config.sigma_scale.depth
+    sigma_uv = _gather(outputs, "sigma_offset_3d", pos)[:, 0] * config.sigma_scale.offset_3d
 
     inverse = np.linalg.inv(input_affine)
     scale = float(input_affine[0, 0])
@@ -126,7 +157,10 @@ def decode(
     members = np.flatnonzero(detections.score >= config.pair_score_threshold)
     pairs = decode_pairs(outputs, layout, center_2d_feat[sel][members], detections.cls[members])
     return detections, PairConstraints(
-        members[pairs.i], members[pairs.j], pairs.distance, pairs.sigma
+        members[pairs.i],
+        members[pairs.j],
+        pairs.distance,
+        pairs.sigma * np.asarray(config.sigma_scale.pair),
     )
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
+from .decode import SigmaScale
 from .layout import Layout, LayoutMismatch, check_compatible
 
 METADATA_PREFIX = "monopair."
@@ -53,6 +54,22 @@ class ModelInfo:
     @property
     def training_focal(self) -> float:
         return float(self.metadata.get("training_focal", "0") or 0)
+
+    @property
+    def sigma_scale(self) -> SigmaScale:
+        """The calibration of the sigmas (1 where the model was never calibrated)."""
+        text = self.metadata.get("sigma_scale")
+        return SigmaScale.from_json(text) if text else SigmaScale()
+
+    @property
+    def refinement(self) -> dict:
+        """What ``monopair calibrate`` measured of the pair refinement on val (or {})."""
+        return json.loads(self.metadata.get("refinement", "{}") or "{}")
+
+    @property
+    def refine_default(self) -> bool:
+        """Refine unless asked otherwise? The measured verdict; the paper's yes if unmeasured."""
+        return bool(self.refinement.get("default", True))
 
 
 def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
@@ -103,6 +120,11 @@ class OnnxModel:
             check_compatible(expected, layout)
         except LayoutMismatch as exc:
             raise ModelError(f"{path}: {exc}") from exc
+        probe = ModelInfo(str(path), layout, meta)
+        try:
+            probe.sigma_scale, probe.refine_default  # noqa: B018 (parse now, fail at load)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ModelError(f"{path}: bad calibration metadata: {exc}") from exc
         if meta.get("layout_hash") != layout.hash:
             raise ModelError(
                 f"{path}: layout hash {meta.get('layout_hash')} does not match its layout ({layout.hash})"
@@ -148,6 +170,9 @@ def describe(info: ModelInfo) -> dict:
             for b in info.layout.branches
         ],
         "variant": info.variant,
+        "refine_default": info.refine_default,
+        "refinement": info.refinement,
+        "sigma_scale": json.loads(info.sigma_scale.to_json()),
         "version": info.metadata.get("version", ""),
         "network": json.loads(info.metadata.get("network", "{}") or "{}"),
         "training_data": json.loads(info.metadata.get("training_data", "{}") or "{}"),

@@ -94,7 +94,11 @@ def _detect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", choices=("kitti", "json"), default="kitti")
     p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
     p.add_argument("--score-threshold", type=float, default=0.3)
-    p.add_argument("--no-refine", action="store_true", help="skip the pair-graph refinement")
+    refine = p.add_mutually_exclusive_group()
+    refine.add_argument("--no-refine", action="store_true", help="skip the pair-graph refinement")
+    refine.add_argument(
+        "--refine", action="store_true", help="force the refinement (default: the model's choice)"
+    )
     p.add_argument(
         "--focal-correction", action="store_true", help="scale depth by fx / training fx"
     )
@@ -111,6 +115,24 @@ def _eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default=None, help="file of frame ids (default: every gt file)")
     p.add_argument("--json", default=None, help="also write the AP report (percent) here")
     p.set_defaults(handler=_lazy("kitti.evaluate:eval_command"))
+
+
+def _calibrate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="fit sigma scales on train frames, measure coverage and the refinement on val, "
+        "write both into the model's metadata",
+    )
+    p.add_argument("model", help="ONNX model to calibrate (rewritten unless --out)")
+    p.add_argument("--data", required=True, help="KITTI-layout root with labels (rendered)")
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--val-split", default="val")
+    p.add_argument("--train-frames", type=int, default=400, help="random train frames")
+    p.add_argument("--val-frames", type=int, default=None, help="first N val frames (all)")
+    p.add_argument("--score-threshold", type=float, default=0.1)
+    p.add_argument("--out", default=None, help="write the calibrated model here instead")
+    p.add_argument("--json", default=None, help="also write the report here")
+    p.set_defaults(handler=_lazy("monopair.calibrate:main"))
 
 
 def _serve(sub: argparse._SubParsersAction) -> None:
@@ -198,6 +220,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _synth,
     _train,
     _export,
+    _calibrate,
     _eval,
     _detect,
     _serve,

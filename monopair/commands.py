@@ -29,7 +29,7 @@ def detect(args: argparse.Namespace) -> int:
     detector = Detector(args.model) if args.model else Detector()
     options = PipelineOptions(
         score_threshold=args.score_threshold,
-        refine=not args.no_refine,
+        refine=False if args.no_refine else (True if args.refine else None),
         focal_correction=args.focal_correction,
     )
     jobs: list[tuple[str, Path, object]] = []

@@ -28,7 +28,8 @@ from solver.uncertainty import location_sigma
 @dataclass(frozen=True)
 class PipelineOptions:
     score_threshold: float = 0.3
-    refine: bool = True
+    # None: the model's measured recommendation (ModelInfo.refine_default); True/False forces
+    refine: bool | None = None
     max_detections: int = 50
     # Scale depth by fx_caller / fx_train when the camera's focal length (after the letterbox)
     # differs from the training camera's: monocular depth is learned as apparent size.
@@ -70,6 +71,17 @@ class Detector:
     ) -> DetectionResult:
         """Detect 3D objects in an (H, W, 3) uint8 RGB image seen by ``calib``."""
         timings: dict[str, float] = {}
+        outputs, affine = self.infer(image_rgb, timings)
+        image_size = (image_rgb.shape[1], image_rgb.shape[0])
+        result = self.postprocess(outputs, affine, image_size, calib, options)
+        result.timings_ms = timings | result.timings_ms
+        return result
+
+    def infer(
+        self, image_rgb: NDArray[np.uint8], timings: dict[str, float] | None = None
+    ) -> tuple[dict[str, NDArray], NDArray[np.float64]]:
+        """Letterbox and run the network: its outputs and the original -> input affine."""
+        timings = {} if timings is None else timings
         tic = time.perf_counter()
         height, width = image_rgb.shape[:2]
         size = (self.layout.input_width, self.layout.input_height)
@@ -77,22 +89,49 @@ class Detector:
         batch = to_network_input(image_rgb, affine, size)
         tic = _lap(timings, "preprocess", tic)
         outputs = self.model.run(batch)
-        tic = _lap(timings, "inference", tic)
+        _lap(timings, "inference", tic)
+        return outputs, affine
+
+    def refines(self, options: PipelineOptions) -> bool:
+        """Whether ``options`` get the pair refinement (None: the model's recommendation)."""
+        if self.model.info.variant != "monopair":
+            return False
+        return self.model.info.refine_default if options.refine is None else options.refine
+
+    def postprocess(
+        self,
+        outputs: dict[str, NDArray],
+        affine: NDArray[np.float64],
+        image_size: tuple[int, int],
+        calib: Calibration,
+        options: PipelineOptions = PipelineOptions(),
+    ) -> DetectionResult:
+        """Network outputs -> decoded (and, as ``refines`` says, refined) detections."""
+        timings: dict[str, float] = {}
+        tic = time.perf_counter()
+        scale = self.model.info.sigma_scale
         config = DecodeConfig(
             score_threshold=options.score_threshold,
             max_detections=options.max_detections,
             focal_correction=options.focal_correction,
             training_focal=self.model.info.training_focal,
             pair_score_threshold=options.pair_score_threshold,
+            sigma_scale=scale,
         )
-        detections, pairs = decode(outputs, self.layout, calib, affine, (width, height), config)
+        detections, pairs = decode(outputs, self.layout, calib, affine, image_size, config)
         detections = with_location_sigma(detections, calib)
         tic = _lap(timings, "head_decode", tic)
         summary = None
-        if options.refine and self.model.info.variant == "monopair":
+        if self.refines(options):
             detections, summary = refine(detections, pairs, calib, self.refine_options)
+            if scale.location != 1.0:
+                sigma = np.where(
+                    detections.refined[:, None], detections.sigma_location * scale.location,
+                    detections.sigma_location,
+                )  # fmt: skip
+                detections = replace(detections, sigma_location=sigma)
         _lap(timings, "pair_solve", tic)
-        return DetectionResult(detections, pairs, summary, (width, height), timings)
+        return DetectionResult(detections, pairs, summary, image_size, timings)
 
 
 def with_location_sigma(detections: Detections, calib: Calibration) -> Detections:

@@ -60,7 +60,11 @@ class OptionFields(_Strict):
     score_threshold: float = Field(
         default=0.3, ge=0.0, le=1.0, description="minimum detection score"
     )
-    refine: bool = Field(default=True, description="refine with the pair graph (Ceres), paper 3.6")
+    refine: bool | None = Field(
+        default=None,
+        description="refine with the pair graph (Ceres), paper 3.6; unset: the model's "
+        "measured recommendation (GET /v1/model: refine_default)",
+    )
     focal_correction: bool = Field(
         default=False, description="scale depth by fx / the training camera's fx"
     )

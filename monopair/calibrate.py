@@ -1,0 +1,274 @@
+"""``monopair calibrate MODEL.onnx --data ROOT``: calibrate the uncertainties and decide the
+refinement default, measured, and record both in the model's ONNX metadata.
+
+1. On train frames, detections are matched to labels (same class, 2D IoU >= 0.5) and the
+   network's errors divided by its sigmas: depth |z~ - z| / sigma_z, projected centre
+   |uv~ - uv| / sigma_uv, pair distance |k~ - k| / sigma^k per axis. Each sigma's scale is the
+   68.27% quantile of its ratios, so 1 scaled sigma covers 68% of the errors.
+2. With those scales, the refined objects' posterior location sigma gets its own scale the
+   same way (train frames again).
+3. On val frames: coverage at 1/2/3 sigma of every calibrated sigma, and Car AP40 with the
+   refinement off and on. The refinement becomes the default only if it raised the sum of
+   the moderate and hard BEV/3D @0.5/0.7 cells; every cell's change is recorded.
+
+Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
+(``{"default": bool, "delta": {...}, "frames": N, ...}``), ``monopair.calibration``
+(coverage report). Needs the ``onnx`` package (train extra) to rewrite the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from kitti.dataset import KittiDataset
+from kitti.evaluate import evaluate_kitti
+from kitti.io import KittiObject
+from models import geometry
+from models.decode import SigmaScale
+from models.types import Calibration, Detections, PairConstraints, sigma_per_axis
+
+from .images import decode_image
+from .pipeline import DetectionResult, Detector, PipelineOptions, to_kitti_objects
+
+ONE_SIGMA = 0.6827
+CELLS = (("loose", "bev"), ("loose", "3d"), ("strict", "bev"), ("strict", "3d"))  # @0.5, @0.7
+
+
+@dataclass
+class Ratios:
+    """|error| / sigma samples per calibrated quantity."""
+
+    depth: list[float] = field(default_factory=list)
+    offset_3d: list[float] = field(default_factory=list)
+    pair: list[list[float]] = field(default_factory=list)  # (n, 3)
+    location: list[list[float]] = field(default_factory=list)  # (n, 3) refined objects
+
+    def coverage(self) -> dict[str, dict[str, float | int]]:
+        """Share of samples within 1, 2, 3 sigma, per quantity (pair and location per axis)."""
+        out: dict[str, dict[str, float | int]] = {}
+        series = {"sigma_z": np.asarray(self.depth), "sigma_uv": np.asarray(self.offset_3d)}
+        for name, values in (("sigma_k", self.pair), ("location_sigma", self.location)):
+            arr = np.asarray(values).reshape(-1, 3)
+            for a, axis in enumerate("xyz"):
+                series[f"{name}_{axis}"] = arr[:, a]
+        for name, r in series.items():
+            out[name] = {"n": int(r.size)} | {
+                f"{k}sigma": float(np.mean(r <= k)) if r.size else float("nan") for k in (1, 2, 3)
+            }
+        return out
+
+
+def _box_iou(a: NDArray, b: NDArray) -> NDArray:
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
+    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+
+
+def match(detections: Detections, labels: list[KittiObject], classes: tuple[str, ...]) -> NDArray:
+    """For each detection the index of its label (same class, 2D IoU >= 0.5, greedy by
+    score), or -1."""
+    out = np.full(len(detections), -1, dtype=np.int64)
+    if not labels or not len(detections):
+        return out
+    gt_boxes = np.array([g.bbox for g in labels], dtype=np.float64)
+    gt_cls = np.array([classes.index(g.type) if g.type in classes else -1 for g in labels])
+    iou = _box_iou(detections.bbox, gt_boxes)
+    iou[detections.cls[:, None] != gt_cls[None, :]] = 0.0
+    taken = np.zeros(len(labels), dtype=bool)
+    for d in np.argsort(-detections.score, kind="stable"):
+        row = np.where(taken, 0.0, iou[d])
+        g = int(np.argmax(row))
+        if row[g] >= 0.5:
+            out[d], taken[g] = g, True
+    return out
+
+
+def _centres(labels: list[KittiObject]) -> NDArray:
+    loc = np.array([g.location for g in labels], dtype=np.float64).reshape(-1, 3)
+    h = np.array([g.dims[0] for g in labels], dtype=np.float64)
+    return geometry.bottom_to_center(loc, h)
+
+
+def collect(
+    result: DetectionResult,
+    labels: list[KittiObject],
+    calib: Calibration,
+    classes: tuple[str, ...],
+    ratios: Ratios,
+) -> None:
+    """Add one frame's |error| / sigma samples (location only for refined objects)."""
+    det, pairs = result.detections, result.pairs
+    gi = match(det, labels, classes)
+    ok = np.flatnonzero(gi >= 0)
+    if ok.size == 0:
+        return
+    centre = _centres(labels)
+    truth_uv, _ = geometry.project(calib.P, centre)
+    g = gi[ok]
+    ratios.depth += list(np.abs(det.depth[ok] - centre[g, 2]) / det.sigma_depth[ok])
+    uv_err = np.abs(det.center_uv[ok] - truth_uv[g]) / det.sigma_uv[ok, None]
+    ratios.offset_3d += list(uv_err.reshape(-1))
+    refined = ok[det.refined[ok]]
+    if refined.size:
+        err = np.abs(det.center[refined] - centre[gi[refined]]) / det.sigma_location[refined]
+        ratios.location += err.tolist()
+    _collect_pairs(pairs, gi, centre, ratios)
+
+
+def _collect_pairs(pairs: PairConstraints, gi: NDArray, centre: NDArray, ratios: Ratios) -> None:
+    if not len(pairs):
+        return
+    both = (gi[pairs.i] >= 0) & (gi[pairs.j] >= 0) & (gi[pairs.i] != gi[pairs.j])
+    if not both.any():
+        return
+    truth = geometry.pair_distance(centre[gi[pairs.i[both]]], centre[gi[pairs.j[both]]])
+    sigma = sigma_per_axis(pairs.sigma, len(pairs))[both]
+    ratios.pair += (np.abs(pairs.distance[both] - truth) / sigma).tolist()
+
+
+def _quantile(values: list[float] | NDArray, axis: int | None = None) -> NDArray:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == 0:
+        return np.ones(3 if axis is not None else ())
+    return np.quantile(arr, ONE_SIGMA, axis=axis)
+
+
+class Frames:
+    """Network outputs of a split's frames, computed once and decoded many times."""
+
+    def __init__(self, detector: Detector, ds: KittiDataset, frames: list[str], desc: str) -> None:
+        self.detector, self.ds, self.frames = detector, ds, frames
+        self.items = []
+        for frame in tqdm(frames, desc=desc, unit="frame"):
+            image = decode_image(ds.image_path(frame).read_bytes())
+            outputs, affine = detector.infer(image)
+            calib = ds.calib(frame).camera
+            self.items.append((frame, outputs, affine, (image.shape[1], image.shape[0]), calib))
+
+    def results(self, options: PipelineOptions):
+        for frame, outputs, affine, size, calib in self.items:
+            result = self.detector.postprocess(outputs, affine, size, calib, options)
+            yield frame, result, calib
+
+
+def fit_scales(train: Frames, options: PipelineOptions) -> tuple[SigmaScale, Ratios]:
+    """Steps 1-2: the sigma scales from train frames."""
+    detector, classes = train.detector, train.detector.classes
+    set_scale(detector, SigmaScale())
+    raw = Ratios()
+    for frame, result, calib in train.results(replace(options, refine=False)):
+        collect(result, train.ds.label(frame), calib, classes, raw)
+    pair = _quantile(raw.pair, axis=0) if raw.pair else np.ones(3)
+    scale = SigmaScale(
+        depth=float(_quantile(raw.depth)),
+        offset_3d=float(_quantile(raw.offset_3d)),
+        pair=tuple(float(v) for v in pair),  # type: ignore[arg-type]
+    )
+    set_scale(detector, scale)
+    posterior = Ratios()
+    for frame, result, calib in train.results(replace(options, refine=True)):
+        collect(result, train.ds.label(frame), calib, classes, posterior)
+    location = float(_quantile(np.asarray(posterior.location).reshape(-1)))
+    return replace(scale, location=location if posterior.location else 1.0), raw
+
+
+def set_scale(detector: Detector, scale: SigmaScale) -> None:
+    detector.model.info.metadata["sigma_scale"] = scale.to_json()
+
+
+def measure_val(val: Frames, options: PipelineOptions) -> tuple[Ratios, dict]:
+    """Step 3: coverage with the scales applied, and AP with the refinement off and on."""
+    ds, classes = val.ds, val.detector.classes
+    ratios = Ratios()
+    preds: dict[str, dict[str, list[KittiObject]]] = {"off": {}, "on": {}}
+    for frame, result, calib in val.results(replace(options, refine=True)):
+        collect(result, ds.label(frame), calib, classes, ratios)
+        preds["on"][frame] = to_kitti_objects(result.detections, classes)
+    for frame, result, _ in val.results(replace(options, refine=False)):
+        preds["off"][frame] = to_kitti_objects(result.detections, classes)
+    gt = {f: ds.label(f) for f in val.frames}
+    reports = {k: evaluate_kitti(gt, v, val.frames) for k, v in preds.items()}
+    return ratios, reports
+
+
+def refinement_verdict(reports: dict, frames: int) -> dict:
+    """Per-class, per-cell AP changes (on - off) and the default they imply (Car, the sum of
+    the moderate and hard BEV/3D @0.5/0.7 cells)."""
+    delta: dict[str, dict[str, list[float]]] = {}
+    for cls in reports["off"]:
+        delta[cls] = {}
+        for setting, metric in CELLS:
+            iou = "0.7" if setting == "strict" and cls == "Car" else "0.5"
+            if cls != "Car":
+                iou = "0.5" if setting == "strict" else "0.25"
+            off = reports["off"][cls][setting][metric]["AP40"]
+            on = reports["on"][cls][setting][metric]["AP40"]
+            delta[cls][f"{metric}@{iou}"] = [round(b - a, 3) for a, b in zip(off, on, strict=True)]
+    car_gain = sum(sum(v[1:]) for v in delta["Car"].values())
+    return {"default": bool(car_gain > 0), "car_gain_sum": round(car_gain, 3), "delta": delta,
+            "frames": frames}  # fmt: skip
+
+
+def write_metadata(path: Path, out: Path, entries: dict[str, str]) -> None:
+    import onnx
+
+    proto = onnx.load(str(path))
+    keep = [p for p in proto.metadata_props if p.key not in entries]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(keep)
+    for key, value in entries.items():
+        item = proto.metadata_props.add()
+        item.key, item.value = key, value
+    onnx.save(proto, str(out))
+
+
+def main(args: argparse.Namespace) -> int:
+    """Handler of ``monopair calibrate``."""
+    model = Path(args.model)
+    detector = Detector(model)
+    ds = KittiDataset(Path(args.data))
+    options = PipelineOptions(score_threshold=args.score_threshold)
+    rng = np.random.default_rng(0)
+    train_ids = ds.frames(args.train_split)
+    train_ids = sorted(rng.choice(train_ids, min(args.train_frames, len(train_ids)), replace=False))
+    val_ids = ds.frames(args.val_split)[: args.val_frames]
+    train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
+    scale, raw = fit_scales(train, options)
+    del train
+    val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
+    ratios, reports = measure_val(val, options)
+    verdict = refinement_verdict(reports, len(val_ids))
+    calibration = {
+        "train_frames": len(train_ids),
+        "val_frames": len(val_ids),
+        "score_threshold": args.score_threshold,
+        "raw_coverage_train": raw.coverage(),
+        "coverage_val": ratios.coverage(),
+    }
+    prefix = "monopair."
+    entries = {
+        f"{prefix}sigma_scale": scale.to_json(),
+        f"{prefix}refinement": json.dumps(verdict, sort_keys=True),
+        f"{prefix}calibration": json.dumps(calibration, sort_keys=True),
+    }
+    write_metadata(model, Path(args.out or model), entries)
+    print(f"sigma scales: {scale.to_json()}")
+    print("coverage on val (1 / 2 / 3 sigma):")
+    for name, c in calibration["coverage_val"].items():
+        print(f"  {name:18s} n={c['n']:6d}  {c['1sigma']:.3f} / {c['2sigma']:.3f} / {c['3sigma']:.3f}")
+    print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
+    print(f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']})")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"sigma_scale": json.loads(scale.to_json()),
+                                               "refinement": verdict} | calibration, indent=1))  # fmt: skip
+    return 0
