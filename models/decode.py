@@ -160,7 +160,7 @@ def decode(
         members[pairs.i],
         members[pairs.j],
         pairs.distance,
-        pairs.sigma * np.asarray(config.sigma_scale.pair),
+        sigma_per_axis(pairs.sigma, len(pairs)) * np.asarray(config.sigma_scale.pair),
     )
 
 

@@ -146,4 +146,4 @@ class PairConstraints:
 
     @classmethod
     def empty(cls) -> PairConstraints:
-        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))

@@ -23,6 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from monopair.pipeline import PipelineOptions
 
 from .access import AccessMiddleware
+from .limits import BodyBudgetMiddleware, HeaderLimitMiddleware
 from .errors import ServiceError, bad_request, invalid, unsupported
 from .inputs import (
     FIELD_OVERHEAD_BYTES,
@@ -39,7 +40,15 @@ from .inputs import (
 from .metrics import Metrics
 from .predictor import Job, ModelState, Outcome, Predictor
 from .render import load_renderer
-from .schemas import BatchFields, DetectFields, DetectJsonRequest, DetectResponse, ErrorResponse
+from .schemas import (
+    QUERY_OPTIONS,
+    BatchFields,
+    DetectFields,
+    DetectJsonRequest,
+    DetectResponse,
+    ErrorResponse,
+    QueryOptions,
+)
 from .settings import ServiceSettings, available_cpus, plan_threads
 from .stream import run_stream
 
@@ -85,7 +94,14 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings, app.state.predictor, app.state.metrics = settings, predictor, metrics
-    app.add_middleware(AccessMiddleware, metrics=metrics)
+    app.add_middleware(
+        BodyBudgetMiddleware,
+        budget=settings.max_inflight_bytes,
+        unknown_length=settings.max_upload_bytes,
+        retry_after_s=settings.retry_after_s,
+    )
+    app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
+    app.add_middleware(AccessMiddleware, metrics=metrics)  # outermost: logs the limits' errors
     _add_error_handlers(app)
 
     @app.get("/", include_in_schema=False)
@@ -120,24 +136,31 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     async def prometheus() -> Response:
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
-    @app.post(
-        "/v1/detect",
-        tags=["detect"],
-        summary="3D detection on one image",
-        description=(
+    detect_doc = {
+        "tags": ["detect"],
+        "summary": "3D detection on one image",
+        "description": (
             "multipart/form-data (`image` file plus fields) or application/json (`image` as "
             "base64). Intrinsics one way: `calib` (KITTI calib file or 'P2:' line), `K` "
             "(3x3 JSON) or `fx`, `fy`, `cx`, `cy`. `format=kitti` answers KITTI label lines "
-            "(text/plain); `render=true` answers the drawing (image/png)."
+            "(text/plain); `render=true` answers the drawing (image/png). The options "
+            "`format`, `refine`, `render`, `score_threshold` may also be query parameters; "
+            "one given both ways with different values is a 422."
         ),
-        openapi_extra={"requestBody": _detect_request_body()},
-        responses=_detect_responses(),
-    )
+        "openapi_extra": {
+            "requestBody": _detect_request_body(),
+            "parameters": _query_option_parameters(),
+        },
+        "responses": _detect_responses(),
+    }
+
+    @app.post("/v1/detect", **detect_doc)
+    @app.post("/detect", operation_id="detect_design_card", **detect_doc)
     async def detect(request: Request) -> Response:
         received = time.perf_counter()
-        _reject_query(request)
+        query = _query_options(request)
         predictor.ensure_capacity()
-        fields, image = await _within(settings, _read_detect(request, settings))
+        fields, image = await _within(settings, _read_detect(request, settings, query))
         upload_ms = (time.perf_counter() - received) * 1000.0
         sniff_image(image)
         camera = resolve_camera(fields)
@@ -251,6 +274,47 @@ def _mime(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
+
+
+def _query_option_parameters() -> list[dict[str, Any]]:
+    schema = DetectFields.model_json_schema()["properties"]
+    return [
+        {"name": name, "in": "query", "required": False, "schema": schema[name]}
+        for name in QUERY_OPTIONS
+    ]
+
+
+def _query_options(request: Request) -> dict[str, str]:
+    """The options given as query parameters (only those; each at most once)."""
+    out: dict[str, str] = {}
+    for name, value in request.query_params.multi_items():
+        if name not in QUERY_OPTIONS:
+            raise invalid(
+                "unknown_field",
+                f"unknown query parameter {name!r} (options allowed in the query: "
+                f"{', '.join(QUERY_OPTIONS)})",
+                name,
+            )
+        if name in out:
+            raise invalid("duplicate_field", f"query parameter {name!r} given twice", name)
+        out[name] = value
+    return out
+
+
+def _merge_query(fields: DetectFields, given: set[str], query: dict[str, str]) -> DetectFields:
+    """Body fields (``given``: the names the body set) plus the query's options, validated
+    alike; one option with two different values is a 422."""
+    options = validate_fields(QueryOptions, query).model_dump(exclude_unset=True)
+    for name, value in options.items():
+        if name in given and getattr(fields, name) != value:
+            raise invalid(
+                "conflicting_field",
+                f"{name!r} is {value!r} in the query but {getattr(fields, name)!r} in the body",
+                name,
+            )
+    return fields.model_copy(update=options)
+
+
 def _reject_query(request: Request) -> None:
     if request.query_params:
         name = next(iter(request.query_params.keys()))
@@ -268,8 +332,10 @@ def _empty_or_unsupported(request: Request, expected: str) -> NoReturn:
     raise unsupported(f"Content-Type {mime!r} is not supported: send {expected}")
 
 
-async def _read_detect(request: Request, settings: ServiceSettings) -> tuple[DetectFields, bytes]:
-    """(fields, image bytes) from a multipart or JSON body."""
+async def _read_detect(
+    request: Request, settings: ServiceSettings, query: dict[str, str]
+) -> tuple[DetectFields, bytes]:
+    """(fields, image bytes) from a multipart or JSON body plus the query's options."""
     if request.headers.get("content-length") == "0":
         raise bad_request("empty body: send multipart/form-data or application/json")
     mime = _mime(request)
@@ -289,13 +355,14 @@ async def _read_detect(request: Request, settings: ServiceSettings) -> tuple[Det
                 "image",
             )
         fields = validate_fields(DetectFields, form.fields)
+        fields = _merge_query(fields, set(form.fields), query)
         image = images[0].data
     elif mime == "application/json":
         limit = settings.max_upload_bytes * 4 // 3 + FIELD_OVERHEAD_BYTES
         check_declared_length(request, limit)
         request_json = validate_json(DetectJsonRequest, await read_body(request, limit))
         image = decode_base64_image(request_json.image)
-        fields = request_json
+        fields = _merge_query(request_json, set(request_json.model_fields_set), query)
     elif mime == "application/x-www-form-urlencoded":  # a form without a file in it
         raise invalid(
             "missing_field", "field 'image' is required: send it as multipart/form-data", "image"

@@ -26,7 +26,7 @@ from .schemas import IntrinsicsFields
 FIELD_OVERHEAD_BYTES = 64 << 10  # room for form fields and multipart framing
 MAX_TEXT_FIELD_BYTES = 64 << 10  # a calib file is ~1 KiB
 FOCAL_RANGE_PX = (1.0, 1e5)
-MAX_MATRIX_ENTRY = 1e7
+MAX_TRANSLATION_M = 10.0  # |P[:, 3]| as metres (t = K^-1 P[:, 3]): KITTI's P2 has ~0.06 m
 
 Fields = TypeVar("Fields", bound=BaseModel)
 
@@ -82,9 +82,10 @@ async def read_multipart(
 ) -> MultipartForm:
     """Parse multipart/form-data under ``limit`` bytes; unknown field names are a 422."""
     check_declared_length(request, limit)
+    tail = bytearray()
     parser = MultiPartParser(
         request.headers,
-        limited_stream(request, limit),
+        _keep_tail(limited_stream(request, limit), tail),
         max_files=max_files,
         max_fields=len(text_fields) + 8,
         max_part_size=MAX_TEXT_FIELD_BYTES,
@@ -93,6 +94,10 @@ async def read_multipart(
         form = await parser.parse()
     except MultiPartException as exc:
         raise bad_request(f"malformed multipart body: {exc.message}") from None
+    boundary = _boundary(request.headers.get("content-type", ""))
+    if boundary and b"--" + boundary + b"--" not in bytes(tail):
+        await form.close()
+        raise bad_request("malformed multipart body: it ends without the closing boundary")
     files: dict[str, list[Upload]] = {}
     fields: dict[str, str] = {}
     try:
@@ -115,6 +120,26 @@ async def read_multipart(
     finally:
         await form.close()
     return MultipartForm(files, fields)
+
+
+TAIL_BYTES = 1024  # the closing boundary (and a short epilogue) must lie in the last bytes
+
+
+async def _keep_tail(
+    stream: AsyncGenerator[bytes, None], tail: bytearray
+) -> AsyncGenerator[bytes, None]:
+    async for chunk in stream:
+        tail.extend(chunk)
+        del tail[:-TAIL_BYTES]
+        yield chunk
+
+
+def _boundary(content_type: str) -> bytes | None:
+    for part in content_type.split(";")[1:]:
+        key, _, value = part.strip().partition("=")
+        if key.lower() == "boundary" and value:
+            return value.strip('"').encode("latin-1")
+    return None
 
 
 def _text(data: bytes, name: str) -> str:
@@ -227,7 +252,7 @@ def resolve_camera(fields: IntrinsicsFields) -> Calibration:
         fx, fy, cx, cy = (float(v) for v in pinhole.values())
         _check_focal(fx, fy)
         camera = Calibration.from_K([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    check_camera(camera)
+    check_camera(camera, sources[0] if sources[0] != "fx/fy/cx/cy" else "fx")
     return camera
 
 
@@ -242,11 +267,6 @@ def _camera_from_k(raw: list[list[float]] | list[float]) -> Calibration:
         raise _intrinsics_error(f"K must be 3x3 (or 9 numbers), got shape {K.shape}", "K")
     if not np.all(np.isfinite(K)):
         raise _intrinsics_error("K has non-finite entries", "K")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
-        raise _intrinsics_error(
-            "K must be upper triangular with last row [0, 0, 1]: [[fx,s,cx],[0,fy,cy],[0,0,1]]",
-            "K",
-        )
     _check_focal(float(K[0, 0]), float(K[1, 1]))
     return Calibration.from_K(K)
 
@@ -262,14 +282,27 @@ def _check_focal(fx: float, fy: float) -> None:
             )
 
 
-def check_camera(camera: Calibration) -> None:
-    """Focal lengths in a plausible range, no absurd entries (they overflow eq. 2)."""
-    _check_focal(camera.fx, camera.fy)
-    biggest = float(np.max(np.abs(camera.P)))
-    if biggest > MAX_MATRIX_ENTRY:
+def check_camera(camera: Calibration, field: str = "calib") -> None:
+    """The one check of every intrinsics source (calib P2, K, fx/fy/cx/cy): P = K [I | t]
+    with K upper triangular, last row [0, 0, 1], focal lengths in range, |t| in metres
+    plausible (a 9e6 translation would put objects millions of metres away)."""
+    P = np.asarray(camera.P, dtype=np.float64)
+    if P.shape != (3, 4) or not np.all(np.isfinite(P)):
+        raise _intrinsics_error("the projection matrix must be 3x4 and finite", field)
+    K = P[:, :3]
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
         raise _intrinsics_error(
-            f"projection matrix entry {biggest:g} is implausibly large (limit {MAX_MATRIX_ENTRY:g})",
-            "calib",
+            "the camera matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (P2 rows: "
+            f"fx s cx tx / 0 fy cy ty / 0 0 1 tz); got rows {K.round(3).tolist()}",
+            field,
+        )
+    _check_focal(float(K[0, 0]), float(K[1, 1]))
+    t = np.linalg.solve(K, P[:, 3])
+    if float(np.max(np.abs(t))) > MAX_TRANSLATION_M:
+        raise _intrinsics_error(
+            f"the projection's translation {np.round(t, 3).tolist()} m is implausible "
+            f"(limit {MAX_TRANSLATION_M:g} m per axis)",
+            field,
         )
 
 

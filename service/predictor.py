@@ -105,6 +105,10 @@ class Predictor:
         self.detector: Detector | None = None
         self.model_summary: dict[str, str] = {}
         self.capacity = plan.workers + settings.queue_limit
+        # Streams together hold at most half the slots: HTTP clients always find the rest.
+        self.stream_capacity = max(1, self.capacity // 2)
+        self._stream_admitted = 0
+        self.streams = 0  # open WebSocket streams (service.stream counts them)
         self._pool = cf.ThreadPoolExecutor(plan.workers, thread_name_prefix="monopair-worker")
         self._admitted = 0  # touched on the event loop only
         self._waiters: list[asyncio.Future[None]] = []
@@ -190,8 +194,12 @@ class Predictor:
         if not self.has_capacity():
             raise overloaded(self.settings.retry_after_s)
 
+    def _stream_may_run(self) -> bool:
+        return self.has_capacity() and self._stream_admitted < self.stream_capacity
+
     async def _wait_for_slot(self) -> None:
-        while not self.has_capacity():
+        """A stream frame's wait: a free slot within the streams' share."""
+        while not self._stream_may_run():
             waiter = asyncio.get_running_loop().create_future()
             self._waiters.append(waiter)
             try:
@@ -200,8 +208,9 @@ class Predictor:
                 if waiter in self._waiters:
                     self._waiters.remove(waiter)
 
-    def _release(self, future: cf.Future[Outcome]) -> None:
+    def _release(self, future: cf.Future[Outcome], stream: bool) -> None:
         self._admitted -= 1
+        self._stream_admitted -= int(stream)
         if future.cancelled():  # never reached a worker
             self.metrics.queued.dec()
         while self._waiters:
@@ -213,6 +222,9 @@ class Predictor:
     async def run(self, job: Job, wait_for_slot: bool = False) -> Outcome:
         """Run ``job`` on a worker under its deadline: 503 when full (unless waiting), 504 late.
 
+        ``wait_for_slot`` (stream frames) waits for a slot within the streams' share
+        (``stream_capacity``) instead of failing.
+
         A job past its deadline is cancelled if still queued and stops at its next stage
         boundary if running; its slot stays taken until the worker lets go of it.
         """
@@ -223,10 +235,13 @@ class Predictor:
             raise overloaded(self.settings.retry_after_s)
         loop = asyncio.get_running_loop()
         self._admitted += 1
+        self._stream_admitted += int(wait_for_slot)
         self.metrics.queued.inc()
         job.admitted_at = time.perf_counter()
         future = self._pool.submit(self._execute, job)
-        future.add_done_callback(lambda f: loop.call_soon_threadsafe(self._release, f))
+        future.add_done_callback(
+            lambda f: loop.call_soon_threadsafe(self._release, f, wait_for_slot)
+        )
         waiting = asyncio.wrap_future(future)
         waiting.add_done_callback(_consume)
         try:

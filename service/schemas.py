@@ -49,9 +49,11 @@ class IntrinsicsFields(_Strict):
     def _k_from_text(cls, value: Any) -> Any:
         """Multipart sends K as a JSON string."""
         if isinstance(value, str):
+            if value.count("[") > 16:  # 3x3 needs 4; deeper nesting is not a matrix
+                raise ValueError("nested too deeply (send [[fx,0,cx],[0,fy,cy],[0,0,1]])")
             try:
                 return json.loads(value)
-            except ValueError:
+            except (ValueError, RecursionError):
                 raise ValueError("not valid JSON (send [[fx,0,cx],[0,fy,cy],[0,0,1]])") from None
         return value
 
@@ -82,6 +84,18 @@ class BatchFields(IntrinsicsFields, OptionFields):
 
 class DetectFields(BatchFields):
     render: bool = Field(default=False, description="answer image/png: 3D boxes + bird's-eye view")
+
+
+QUERY_OPTIONS = ("format", "refine", "render", "score_threshold")
+# The options a detect request may give as query parameters: DetectFields' own definitions.
+QueryOptions = create_model(
+    "QueryOptions",
+    __base__=_Strict,
+    **{  # type: ignore[call-overload]
+        name: (DetectFields.model_fields[name].annotation, DetectFields.model_fields[name])
+        for name in QUERY_OPTIONS
+    },
+)
 
 
 class DetectJsonRequest(DetectFields):

@@ -33,6 +33,53 @@ def settings_from_args(args: argparse.Namespace) -> ServiceSettings:
     return ServiceSettings(**overrides)
 
 
+def protocol_with_header_timeout(timeout_s: float) -> type:
+    """uvicorn's h11 protocol, closing a connection whose first request line and headers
+    have not all arrived within ``timeout_s`` (uvicorn has no such timer: a client sending
+    its headers byte by byte would hold the connection for ever)."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class LimitedH11Protocol(H11Protocol):
+        def connection_made(self, transport):  # type: ignore[no-untyped-def]
+            super().connection_made(transport)
+            self.header_timer = self.loop.call_later(timeout_s, self._headers_too_slow)
+
+        def _headers_too_slow(self) -> None:
+            if self.cycle is None and not self.transport.is_closing():
+                self.transport.close()
+
+        def handle_events(self) -> None:
+            super().handle_events()
+            if self.cycle is not None:
+                self.header_timer.cancel()
+
+        def connection_lost(self, exc):  # type: ignore[no-untyped-def]
+            self.header_timer.cancel()
+            super().connection_lost(exc)
+
+    return LimitedH11Protocol
+
+
+def uvicorn_config(app: Any, settings: ServiceSettings, **overrides: Any) -> Any:
+    """The uvicorn configuration of the service: h11 with bounded header bytes and a header
+    timeout, WebSocket messages bounded by the upload limit, graceful drain on SIGTERM."""
+    import uvicorn
+
+    options: dict[str, Any] = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level,
+        "access_log": False,  # the service logs one JSON line per request itself
+        "http": protocol_with_header_timeout(settings.header_timeout_s),
+        # h11 refuses headers still incomplete past this many bytes after a read (400); the
+        # HeaderLimitMiddleware answers 431 to larger ones that arrived in a single read
+        "h11_max_incomplete_event_size": settings.max_header_bytes,
+        "ws_max_size": settings.max_upload_bytes,
+        "timeout_graceful_shutdown": int(settings.shutdown_timeout_s),
+    }
+    return uvicorn.Config(app, **(options | overrides))
+
+
 def serve(args: argparse.Namespace) -> int:
     """Start uvicorn on the app; SIGTERM / Ctrl-C drain in-flight requests, then exit."""
     import uvicorn
@@ -42,14 +89,5 @@ def serve(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(args)
     configure_logging(settings.log_level)
-    app = create_app(settings)
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        access_log=False,  # the service logs one JSON line per request itself
-        ws_max_size=settings.max_upload_bytes,
-        timeout_graceful_shutdown=int(settings.shutdown_timeout_s),
-    )
+    uvicorn.Server(uvicorn_config(create_app(settings), settings)).run()
     return 0

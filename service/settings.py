@@ -36,6 +36,21 @@ class ServiceSettings(BaseSettings):
     max_batch_images: int = Field(default=32, ge=1)
     max_batch_bytes: int = Field(default=64 << 20, ge=1024)
     stream_queue_frames: int = Field(default=4, ge=1, description="frames a stream may queue")
+    max_streams: int = Field(
+        default=4, ge=0, description="open WebSocket streams at once; more are closed with 1013"
+    )
+    max_header_bytes: int = Field(
+        default=32 << 10, ge=1024, description="request line + headers; past it the connection closes"
+    )
+    header_timeout_s: float = Field(
+        default=10.0, gt=0, description="time to send the request line and headers"
+    )
+    max_inflight_bytes: int = Field(
+        default=96 << 20,
+        ge=1024,
+        description="request bodies being received at once (declared or, if not, the upload "
+        "limit each); past it 503 before a byte is read",
+    )
     principal_point_margin: float = Field(
         default=0.5, ge=0, description="how far (x image size) cx, cy may lie outside the image"
     )

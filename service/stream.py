@@ -66,7 +66,7 @@ async def _read_config(websocket: WebSocket) -> tuple[Calibration, PipelineOptio
         raise bad_request("the first message must be JSON text with the intrinsics", "config")
     try:
         raw = json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):
         raise bad_request("the first message is not valid JSON", "config") from None
     if not isinstance(raw, dict):
         raise bad_request("the first message must be a JSON object", "config")
@@ -90,6 +90,25 @@ async def run_stream(
             websocket, ServiceError(503, "model_unavailable", predictor.reason), TRY_AGAIN_LATER
         )
         return
+    if predictor.streams >= settings.max_streams:
+        busy = ServiceError(
+            503,
+            "too_many_streams",
+            f"{predictor.streams} streams are open, the limit is {settings.max_streams}; "
+            "try again later",
+        )
+        await _refuse(websocket, busy, TRY_AGAIN_LATER)
+        return
+    predictor.streams += 1
+    try:
+        await _serve_stream(websocket, predictor, settings, metrics)
+    finally:
+        predictor.streams -= 1
+
+
+async def _serve_stream(
+    websocket: WebSocket, predictor: Predictor, settings: ServiceSettings, metrics: Metrics
+) -> None:
     try:
         config = await _read_config(websocket)
     except ServiceError as exc:

@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import types
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,7 @@ from monopair.serialize import result_to_dict
 from service import ServiceSettings, create_app
 from service.access import JsonFormatter
 from service.schemas import DetectResponse, StreamAnswer
+from service.server import uvicorn_config
 from service.settings import available_cpus as service_cpus
 from service.settings import cgroup_cpu_limit, plan_threads
 
@@ -130,9 +132,7 @@ class LiveServer:
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        config = uvicorn.Config(
-            self.app, log_level="warning", access_log=False, ws_max_size=settings.max_upload_bytes
-        )
+        config = uvicorn_config(self.app, settings, log_level="warning")
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(
             target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True
@@ -305,9 +305,14 @@ def test_kitti_output_parses_with_the_project_reader(
 
 
 def png_header_claiming(width: int, height: int) -> bytes:
-    """A PNG signature + IHDR declaring a huge image (a decompression bomb's header)."""
-    ihdr = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
-    return b"\x89PNG\r\n\x1a\n" + (13).to_bytes(4, "big") + b"IHDR" + ihdr + b"\0\0\0\0" * 8
+    """A PNG signature + valid IHDR declaring a huge image (a decompression bomb's header)."""
+    ihdr = b"IHDR" + width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
+    crc = zlib.crc32(ihdr).to_bytes(4, "big")
+    return b"\x89PNG\r\n\x1a\n" + (13).to_bytes(4, "big") + ihdr + crc + b"\0\0\0\0" * 8
+
+
+def _deep(n: int) -> str:
+    return "[" * n + "]" * n
 
 
 BAD_REQUESTS: list[tuple[str, dict[str, Any], int, str, str | None]] = [
@@ -341,8 +346,32 @@ BAD_REQUESTS: list[tuple[str, dict[str, Any], int, str, str | None]] = [
      "invalid_intrinsics", "cy"),
     ("two sources", {"fields": PINHOLE | {"calib": KITTI_CALIB}}, 422, "invalid_intrinsics", None),
     ("unknown field", {"fields": PINHOLE | {"colour": "red"}}, 422, "unknown_field", "colour"),
-    ("unknown query", {"fields": PINHOLE, "params": {"format": "kitti"}}, 422, "unknown_field",
+    ("unknown query", {"fields": PINHOLE, "params": {"colour": "red"}}, 422, "unknown_field",
+     "colour"),
+    ("query conflicts with field", {"fields": PINHOLE | {"format": "json"},
+                                    "params": {"format": "kitti"}}, 422, "conflicting_field",
      "format"),
+    ("query option invalid", {"fields": PINHOLE, "params": {"score_threshold": "7"}}, 422,
+     "invalid_field", "score_threshold"),
+    # issue 15: one rule for every intrinsics source, nesting, PNG headers, multipart framing
+    ("K nested 5000 deep", {"fields": {"K": _deep(5000)}}, 422, "invalid_field", "K"),
+    ("json K nested 5000 deep", {"json_image": True, "json": {"K": _deep(5000)}}, 422,
+     "invalid_field", "K"),
+    ("K lower-left entry", {"fields": {"K": "[[721,0,609],[300,721,172],[0,0,1]]"}}, 422,
+     "invalid_intrinsics", "K"),
+    ("calib K lower-left entry", {"fields": {"calib": "721 0 609 300 721 172 0 0 1"}}, 422,
+     "invalid_intrinsics", "calib"),
+    ("P2 with P[2,2] = -1", {"fields": {"calib": "P2: 721 0 609 44 0 721 172 0 0 0 -1 0"}}, 422,
+     "invalid_intrinsics", "calib"),
+    ("P2 translation 9e6", {"fields": {"calib": "P2: 721 0 609 9e6 0 721 172 9e6 0 0 1 0"}}, 422,
+     "invalid_intrinsics", "calib"),
+    ("png magic + random bytes", {"image": b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4}, 422,
+     "invalid_image", "image"),
+    ("png 1100000 x 1 (decoder limit)", {"image": png_header_claiming(1_100_000, 1)}, 422,
+     "invalid_image", "image"),
+    ("multipart without closing boundary", {"raw": "unclosed_multipart",
+                                            "content_type": "multipart/form-data; boundary=b"},
+     400, "bad_request", None),
     ("threshold > 1", {"fields": PINHOLE | {"score_threshold": "2"}}, 422, "invalid_field",
      "score_threshold"),
     ("format xml", {"fields": PINHOLE | {"format": "xml"}}, 422, "invalid_field", "format"),
@@ -378,6 +407,11 @@ def _bad_request(
         "tiny_png": encode(np.zeros((4, 4, 3), np.uint8)),
         "bomb_png": encode(np.zeros((1500, 1500, 3), np.uint8)),  # 2.25 MP > 2 MP, ~10 KB
         "huge": b"\x89PNG\r\n\x1a\n" + b"\0" * (limit + 100_000),
+        "unclosed_multipart": (
+            b"--b\r\nContent-Disposition: form-data; name=image; filename=a.png\r\n\r\n"
+            + good_png
+            + b"\r\n--b\r\nContent-Disposition: form-data; name=fx\r\n\r\n700\r\n"
+        ),
     }
     if "raw" in spec:
         raw = spec["raw"]
@@ -394,10 +428,14 @@ def _bad_request(
                 content=chunks(),
                 headers={"Content-Type": "multipart/form-data; boundary=b"},
             )
+        raw = specials.get(raw, raw) if isinstance(raw, str) else raw
         headers = {"Content-Type": spec["content_type"]} if "content_type" in spec else {}
         return http.post("/v1/detect", content=raw, headers=headers)
     if "json" in spec:
-        return http.post("/v1/detect", json=spec["json"])
+        body = dict(spec["json"])
+        if spec.get("json_image"):
+            body["image"] = base64.b64encode(good_png).decode()
+        return http.post("/v1/detect", json=body)
     image = spec.get("image", good_png)
     image = specials.get(image, image) if isinstance(image, str) else image
     fields = spec.get("fields", PINHOLE)
@@ -658,6 +696,8 @@ def test_stream_keeps_order_and_reports_drops(
         ("{not json", "bad_request"),
         (json.dumps({"fx": 700}), "invalid_intrinsics"),
         (json.dumps({"calib": KITTI_CALIB, "speed": 3}), "unknown_field"),
+        (json.dumps({"K": "[" * 5000 + "]" * 5000}), "invalid_field"),  # issue 15
+        ("[" * 5000 + "]" * 5000, "bad_request"),
     ],
 )
 def test_stream_protocol_errors_close_1008(server: LiveServer, first: Any, code: str) -> None:
@@ -948,3 +988,149 @@ def test_openapi_fuzzing_finds_no_500(server: LiveServer) -> None:
     assert not failures, failures[:3]
     assert calls["n"] > 50
     assert httpx.get(server.url + "/readyz").status_code == 200
+
+
+# ----------------------------------------------------------------------------- issue 15
+
+
+def test_stream_count_is_limited_and_http_keeps_its_share(
+    model_path: Path, frame_png: bytes
+) -> None:
+    """Streams beyond max_streams are closed with 1013 and a message; streams flooding frames
+    hold at most half the slots, so HTTP requests still get answers."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    settings = settings_for(model_path, max_streams=2, queue_limit=2, stream_queue_frames=2)
+    frame = encode(street_frame(1), ".jpg")
+    stop = threading.Event()
+    with LiveServer(settings) as live, contextlib.ExitStack() as stack:
+        live.wait_ready()
+        streams = [stack.enter_context(connect(ws_url(live), max_size=None)) for _ in range(2)]
+        try:
+            for ws in streams:
+                ws.send(json.dumps({"calib": KITTI_CALIB}))
+                assert json.loads(ws.recv(timeout=30))["ready"] is True
+            with connect(ws_url(live)) as third:
+                error = json.loads(third.recv(timeout=10))["error"]
+                assert error["code"] == "too_many_streams" and "limit is 2" in error["message"]
+                with pytest.raises(ConnectionClosed) as closed:
+                    third.recv(timeout=10)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1013
+
+            def flood(ws: Any) -> None:
+                while not stop.is_set():
+                    ws.send(frame)
+                    time.sleep(0.01)
+
+            floods = [threading.Thread(target=flood, args=(ws,), daemon=True) for ws in streams]
+            for t in floods:
+                t.start()
+            time.sleep(0.5)
+            with httpx.Client(base_url=live.url, timeout=60) as http:
+                codes = [post_detect(http, frame_png, PINHOLE).status_code for _ in range(6)]
+            assert codes.count(200) >= 5, codes
+        finally:
+            stop.set()
+            time.sleep(0.1)
+
+
+def test_bytes_in_flight_are_bounded_before_reading(model_path: Path, frame_png: bytes) -> None:
+    """A body declared past the in-flight budget (with others being received) is a 503
+    before a byte is read; the service stays healthy."""
+    settings = settings_for(model_path, max_inflight_bytes=1 << 20)
+    with LiveServer(settings) as live:
+        live.wait_ready()
+        with socket.create_connection(("127.0.0.1", live.port)) as slow:
+            # a slow client holding 900 KB of declared body, sending only its headers
+            slow.sendall(
+                b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; "
+                b"boundary=b\r\nContent-Length: 900000\r\n\r\n--b\r\n"
+            )
+            time.sleep(0.3)
+            with httpx.Client(base_url=live.url, timeout=30) as http:
+                refused = http.post(
+                    "/v1/detect",
+                    content=b"x" * 300_000,
+                    headers={"Content-Type": "multipart/form-data; boundary=b"},
+                )
+                assert refused.status_code == 503 and "Retry-After" in refused.headers
+                assert refused.json()["error"]["code"] == "overloaded"
+        with httpx.Client(base_url=live.url, timeout=30) as http:
+            deadline = time.monotonic() + 10
+            while (ok := post_detect(http, frame_png, PINHOLE)).status_code == 503:
+                assert time.monotonic() < deadline, "the reservation was never released"
+                time.sleep(0.05)
+            assert ok.status_code == 200
+
+
+def test_header_bytes_and_header_time_are_limited(model_path: Path) -> None:
+    settings = settings_for(model_path, max_header_bytes=8192, header_timeout_s=0.5)
+    with LiveServer(settings) as live:
+        with socket.create_connection(("127.0.0.1", live.port), timeout=10) as big:
+            big.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: " + b"a" * 65536 + b"\r\n\r\n")
+            reply = big.recv(4096)
+            assert reply.startswith((b"HTTP/1.1 431", b"HTTP/1.1 400")) or reply == b""
+        with socket.create_connection(("127.0.0.1", live.port), timeout=10) as slow:
+            slow.sendall(b"GET /healthz HTTP/1.1\r\n")
+            start = time.monotonic()
+            assert slow.recv(4096) == b""  # closed by the server, not answered
+            assert time.monotonic() - start < 5
+        assert httpx.get(live.url + "/healthz").status_code == 200
+
+
+def _jpeg_with_orientation(rgb: np.ndarray, orientation: int) -> bytes:
+    """A JPEG with an EXIF APP1 segment saying ``orientation``."""
+    jpeg = encode(rgb, ".jpg")
+    tiff = (
+        b"MM\x00\x2a\x00\x00\x00\x08\x00\x01"
+        + b"\x01\x12\x00\x03\x00\x00\x00\x01"
+        + orientation.to_bytes(2, "big")
+        + b"\x00\x00\x00\x00\x00\x00"
+    )
+    app1 = b"Exif\x00\x00" + tiff
+    segment = b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1
+    return jpeg[:2] + segment + jpeg[2:]
+
+
+def test_exif_orientation_is_ignored_on_every_decode_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Intrinsics describe the sensor's pixels: an EXIF rotation is never applied, by the
+    libjpeg-turbo path nor by the OpenCV fallback (which would rotate by default)."""
+    import monopair.images
+
+    rgb = street_frame(2)
+    tagged = _jpeg_with_orientation(rgb, 6)
+    fast = decode_image(tagged)
+    monkeypatch.setattr(monopair.images, "simplejpeg", None)
+    fallback = decode_image(tagged)
+    assert fast.shape == fallback.shape == rgb.shape
+    assert np.abs(fast.astype(int) - fallback.astype(int)).mean() < 2.0
+
+
+def test_detect_alias_and_query_options(client: httpx.Client, frame_png: bytes) -> None:
+    """POST /detect is /v1/detect; options may be query parameters."""
+    expected = comparable(
+        post_detect(client, frame_png, PINHOLE | {"score_threshold": "0.2"}).json()
+    )
+    for path in ("/detect", "/v1/detect"):
+        response = client.post(
+            path,
+            params={"score_threshold": "0.2", "format": "json"},
+            data=PINHOLE,
+            files={"image": ("f.png", frame_png, "image/png")},
+        )
+        assert response.status_code == 200, response.text
+        assert comparable(response.json()) == expected
+    kitti = client.post(
+        "/detect", params={"format": "kitti"}, data=PINHOLE,
+        files={"image": ("f.png", frame_png, "image/png")},
+    )  # fmt: skip
+    assert kitti.headers["content-type"].startswith("text/plain")
+    same = client.post(
+        "/detect", params={"format": "json"}, data=PINHOLE | {"format": "json"},
+        files={"image": ("f.png", frame_png, "image/png")},
+    )  # fmt: skip
+    assert same.status_code == 200
+    paths = client.get("/openapi.json").json()["paths"]
+    params = {p["name"] for p in paths["/detect"]["post"]["parameters"]}
+    assert {"format", "refine", "render", "score_threshold"} <= params
