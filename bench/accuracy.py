@@ -205,7 +205,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--score-threshold", type=float, default=0.1)
     parser.add_argument("--json", default=None, help="write all reports here")
     parser.add_argument(
-        "--real", default=None, help="labelled real KITTI frames to report beside (e.g. ../shared/kitti_real_dev)"
+        "--real",
+        default=None,
+        help="labelled real KITTI frames to report beside (e.g. ../shared/kitti_real_dev)",
     )
     args = parser.parse_args(argv)
 

@@ -1,6 +1,6 @@
 """CPU latency of the whole pipeline, stage by stage, each beside its naive counterpart.
 
-    OPENBLAS_NUM_THREADS=1 python -m bench.latency --data /work/data/kitti_synth \
+    OPENBLAS_NUM_THREADS=1 python -m bench.latency --data data/kitti_synth_v2 \
         [--model M.onnx] [--int8 Q.onnx] [--checkpoint runs/lite/last.pt] \
         [--json docs/performance.json] [--markdown OUT.md]
 
@@ -62,7 +62,7 @@ from monopair.serialize import result_to_dict
 from solver import Formulation, RefineOptions, refine
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = Path("/work/data/kitti_synth")
+DEFAULT_DATA = REPO / "data" / "kitti_synth_v2"
 DEFAULT_CHECKPOINT = REPO / "runs" / "lite" / "last.pt"
 # This CPU's limits on its 2 cores (a 4096^2 GEMM, measured when the issue was filed).
 PEAK_GFLOPS = {"fp32": 143.0, "bf16": 510.0}

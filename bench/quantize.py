@@ -1,7 +1,7 @@
 """Faster variants of an exported MonoPair model: fused heads (fp32) and static int8 (QDQ).
 
     python -m bench.quantize --model models/weights/monopair_lite.onnx \
-        --data /work/data/kitti_synth --out-fused F.onnx --out-int8 Q.onnx
+        --data data/kitti_synth_v2 --out-fused F.onnx --out-int8 Q.onnx
 
 1. ``fuse_heads``: the 11 branch heads (paper Figure 1) all read the same feature map with a
    3x3 conv + ReLU + 1x1 conv each. They become one 3x3 conv with all heads' filters stacked,

@@ -27,7 +27,18 @@ python="${PYTHON:-$repo/.venv/bin/python}"
 tag="localhost/monopair:dev"
 base_tag="localhost/monopair-base:bookworm-py311"
 suite="bookworm"
-mirror="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
+# The Debian mirror for debootstrap: DEBIAN_MIRROR, else the one this machine's apt uses.
+apt_mirror() {
+  local uri
+  uri=$(grep -hsE '^URIs:' /etc/apt/sources.list.d/*.sources 2>/dev/null | awk '{print $2}' | grep -v security | head -n1)
+  [ -n "$uri" ] || uri=$(grep -hsE '^deb ' /etc/apt/sources.list /etc/apt/sources.list.d/*.list 2>/dev/null | awk '{print $2}' | grep -v security | head -n1)
+  printf '%s' "$uri"
+}
+mirror="${DEBIAN_MIRROR:-$(apt_mirror)}"
+if [ -z "$mirror" ]; then
+  echo "build_image.sh: no Debian mirror: set DEBIAN_MIRROR (none found in /etc/apt)" >&2
+  exit 2
+fi
 port=18080
 model=""
 keep=0 wheelhouse_only=0 rebuild_base=0 run_checks=1 skip_build=0

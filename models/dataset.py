@@ -97,7 +97,9 @@ def load_frames(
     return out
 
 
-def load_real_frames(folder: str | Path, layout: Layout, progress: bool = True) -> NDArray[np.uint8]:
+def load_real_frames(
+    folder: str | Path, layout: Layout, progress: bool = True
+) -> NDArray[np.uint8]:
     """Every image under ``folder`` (recursively), letterboxed to the input size: (N, H, W, 3) RGB."""
     paths = sorted(p for p in Path(folder).rglob("*") if p.suffix.lower() in (".png", ".jpg"))
     if not paths:

@@ -63,6 +63,7 @@ def branches_with_pair_sigma(channels: int) -> tuple[Branch, ...]:
         for b in BRANCHES
     )
 
+
 ACTIVATIONS = frozenset({"sigmoid", "inverse_sigmoid_depth", "exp", "identity"})
 
 

@@ -265,9 +265,13 @@ def main(args: argparse.Namespace) -> int:
     print(f"sigma scales: {scale.to_json()}")
     print("coverage on val (1 / 2 / 3 sigma):")
     for name, c in calibration["coverage_val"].items():
-        print(f"  {name:18s} n={c['n']:6d}  {c['1sigma']:.3f} / {c['2sigma']:.3f} / {c['3sigma']:.3f}")
+        print(
+            f"  {name:18s} n={c['n']:6d}  {c['1sigma']:.3f} / {c['2sigma']:.3f} / {c['3sigma']:.3f}"
+        )
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
-    print(f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']})")
+    print(
+        f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']})"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps({"sigma_scale": json.loads(scale.to_json()),
                                                "refinement": verdict} | calibration, indent=1))  # fmt: skip

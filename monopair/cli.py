@@ -90,7 +90,14 @@ def _detect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--P2", help="a KITTI 'P2: ...' line or 12 numbers (or 9 for K)")
     p.add_argument("--data", help="KITTI-layout root: each frame with its own calib")
     p.add_argument("--split", default=None, help="with --data: ImageSets name or file")
-    p.add_argument("--out", help="directory for NNNNNN.txt / .json (default: print)")
+    p.add_argument(
+        "--shard", type=_shard, default=None, metavar="I/N",
+        help="with --data: only shard I of N (frames I, I+N, ...), e.g. a Kubernetes "
+        "Indexed Job's $JOB_COMPLETION_INDEX/N",
+    )  # fmt: skip
+    p.add_argument("--video", help="a video file or a folder of frames: write --out OUT.mp4")
+    p.add_argument("--fov", type=float, default=None, help="with --video and no calib: degrees")
+    p.add_argument("--out", help="directory for NNNNNN.txt / .json, or the --video MP4")
     p.add_argument("--format", choices=("kitti", "json"), default="kitti")
     p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
     p.add_argument("--score-threshold", type=float, default=0.3)
@@ -203,6 +210,17 @@ def _loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback host")
     p.add_argument("--out", required=True, help="directory for loadtest.json + loadtest.png")
     p.set_defaults(handler=_lazy("monopair.loadtest:main"))
+
+
+def _shard(text: str) -> tuple[int, int]:
+    index, sep, count = text.partition("/")
+    try:
+        i, n = int(index), int(count)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected I/N like 0/4, got {text!r}") from None
+    if not sep or n < 1 or not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"expected I/N with 0 <= I < N, got {text!r}")
+    return i, n
 
 
 def _int_list(text: str) -> tuple[int, ...]:

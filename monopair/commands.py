@@ -12,6 +12,42 @@ def stats(args: argparse.Namespace) -> int:
     return 0
 
 
+def shard(items: list[str], index: int, count: int) -> list[str]:
+    """Shard ``index`` of ``count``: every count-th item from ``index`` (each item lands in
+    exactly one shard; shard sizes differ by at most one)."""
+    if not 0 <= index < count:
+        raise ValueError(f"shard {index}/{count}: need 0 <= I < N")
+    return items[index::count]
+
+
+def _detect_video(args: argparse.Namespace, detector, options) -> int:  # type: ignore[no-untyped-def]
+    import sys
+    from pathlib import Path
+
+    from kitti.io import parse_camera, read_calib
+
+    from .video import annotate_video
+
+    if not args.out:
+        raise ValueError("--video needs --out OUT.mp4")
+    camera = None
+    if args.calib:
+        camera = read_calib(args.calib).camera
+    elif args.P2:
+        camera = parse_camera(args.P2, "--P2")
+    elif args.fov is None:
+        raise ValueError("--video needs intrinsics: --calib FILE, --P2 '...' or --fov DEGREES")
+    else:
+        print(
+            f"warning: intrinsics guessed from --fov {args.fov:g} (principal point at the "
+            "centre): depths are only as right as that guess",
+            file=sys.stderr,
+        )
+    n = annotate_video(detector, Path(args.video), Path(args.out), camera, options, args.fov)
+    print(f"wrote {n} frames to {args.out}")
+    return 0
+
+
 def detect(args: argparse.Namespace) -> int:
     """``monopair detect``: images (or a KITTI-layout directory) -> label files or JSON."""
     import json
@@ -32,10 +68,15 @@ def detect(args: argparse.Namespace) -> int:
         refine=False if args.no_refine else (True if args.refine else None),
         focal_correction=args.focal_correction,
     )
+    if getattr(args, "video", None):
+        return _detect_video(args, detector, options)
     jobs: list[tuple[str, Path, object]] = []
     if args.data:
         ds = KittiDataset(Path(args.data))
-        for frame in ds.frames(args.split):
+        frames = ds.frames(args.split)
+        if args.shard is not None:
+            frames = shard(frames, *args.shard)
+        for frame in frames:
             jobs.append((frame, ds.image_path(frame), ds.calib_path(frame)))
     else:
         if not args.images:

@@ -1,11 +1,17 @@
 #!/usr/bin/env bash
 # Set up (idempotent) and run every check: lint, format, types, tests.
+# PYTHON picks the interpreter, VENV the environment (default .venv), EXTRAS the extras
+# (default train,test; torch's CPU wheel exists here for Python 3.11 only, so other Pythons
+# take EXTRAS=test and the torch tests skip, saying so).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
-if [ ! -x .venv/bin/python ]; then "$PY" -m venv .venv; fi
-.venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e '.[train,test]'
-echo "== ruff"; .venv/bin/ruff check . && .venv/bin/ruff format --check .
-echo "== mypy (torch-free packages)"; .venv/bin/mypy
-echo "== pytest"; .venv/bin/python -m pytest "$@"
+VENV=${VENV:-.venv}
+EXTRAS=${EXTRAS:-train,test}
+if [ ! -x "$VENV/bin/python" ]; then "$PY" -m venv "$VENV"; fi
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q -e ".[$EXTRAS]"
+echo "== $("$VENV/bin/python" --version) ($VENV, extras $EXTRAS)"
+echo "== ruff"; "$VENV/bin/ruff" check . && "$VENV/bin/ruff" format --check .
+echo "== mypy (torch-free packages)"; "$VENV/bin/mypy"
+echo "== pytest"; "$VENV/bin/python" -m pytest "$@"

@@ -16,14 +16,19 @@ from typing import Any, NoReturn, TypeVar
 
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
+from fastapi.responses import (
+    HTMLResponse,
+    JSONResponse,
+    PlainTextResponse,
+    Response,
+    StreamingResponse,
+)
 from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from monopair.pipeline import PipelineOptions
 
 from .access import AccessMiddleware
-from .limits import BodyBudgetMiddleware, HeaderLimitMiddleware
 from .errors import ServiceError, bad_request, invalid, unsupported
 from .inputs import (
     FIELD_OVERHEAD_BYTES,
@@ -37,6 +42,7 @@ from .inputs import (
     validate_fields,
     validate_json,
 )
+from .limits import BodyBudgetMiddleware, HeaderLimitMiddleware
 from .metrics import Metrics
 from .predictor import Job, ModelState, Outcome, Predictor
 from .render import load_renderer
@@ -132,7 +138,13 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     async def model() -> dict[str, Any]:
         return predictor.describe()
 
-    @app.get("/metrics", tags=["ops"], summary="Prometheus metrics")
+    @app.get(
+        "/metrics",
+        tags=["ops"],
+        summary="Prometheus metrics (text exposition format)",
+        response_class=PlainTextResponse,
+        responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+    )
     async def prometheus() -> Response:
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
@@ -272,8 +284,6 @@ def server_timing(timings: dict[str, float]) -> str:
 
 def _mime(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
-
-
 
 
 def _query_option_parameters() -> list[dict[str, Any]]:
@@ -486,9 +496,19 @@ def _multipart_properties(model: type[BatchFields]) -> dict[str, Any]:
     return properties
 
 
+PINHOLE_FIELDS = ("fx", "fy", "cx", "cy")
+# Exactly one intrinsics source: calib, K, or all four pinhole numbers (the others absent).
+INTRINSICS_ONE_OF = [
+    {"required": ["calib"], "not": {"anyOf": [{"required": [n]} for n in ("K", *PINHOLE_FIELDS)]}},
+    {"required": ["K"], "not": {"anyOf": [{"required": [n]} for n in ("calib", *PINHOLE_FIELDS)]}},
+    {"required": list(PINHOLE_FIELDS), "not": {"anyOf": [{"required": ["calib"]}, {"required": ["K"]}]}},
+]  # fmt: skip
+
+
 def _detect_request_body() -> dict[str, Any]:
     json_schema = DetectJsonRequest.model_json_schema()
     json_schema["additionalProperties"] = False
+    json_schema["oneOf"] = INTRINSICS_ONE_OF
     return {
         "required": True,
         "content": {
@@ -497,10 +517,12 @@ def _detect_request_body() -> dict[str, Any]:
                     "type": "object",
                     "required": ["image"],
                     "additionalProperties": False,
+                    "oneOf": INTRINSICS_ONE_OF,
                     "properties": {
                         "image": {
                             "type": "string",
                             "format": "binary",
+                            "minLength": 1,
                             "description": "JPEG or PNG",
                         },
                         **_multipart_properties(DetectFields),
@@ -521,10 +543,11 @@ def _batch_request_body(max_images: int) -> dict[str, Any]:
                     "type": "object",
                     "required": ["images"],
                     "additionalProperties": False,
+                    "oneOf": INTRINSICS_ONE_OF,
                     "properties": {
                         "images": {
                             "type": "array",
-                            "items": {"type": "string", "format": "binary"},
+                            "items": {"type": "string", "format": "binary", "minLength": 1},
                             "minItems": 1,
                             "maxItems": max_images,
                         },

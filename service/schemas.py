@@ -101,7 +101,9 @@ QueryOptions = create_model(
 class DetectJsonRequest(DetectFields):
     """``POST /v1/detect`` with ``Content-Type: application/json``."""
 
-    image: str = Field(description="JPEG or PNG bytes, base64 (a data: URL prefix is accepted)")
+    image: str = Field(
+        min_length=1, description="JPEG or PNG bytes, base64 (a data: URL prefix is accepted)"
+    )
 
 
 # ----------------------------------------------------------------------------- responses

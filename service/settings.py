@@ -40,7 +40,9 @@ class ServiceSettings(BaseSettings):
         default=4, ge=0, description="open WebSocket streams at once; more are closed with 1013"
     )
     max_header_bytes: int = Field(
-        default=32 << 10, ge=1024, description="request line + headers; past it the connection closes"
+        default=32 << 10,
+        ge=1024,
+        description="request line + headers; past it the connection closes",
     )
     header_timeout_s: float = Field(
         default=10.0, gt=0, description="time to send the request line and headers"

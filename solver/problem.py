@@ -96,11 +96,14 @@ def gate_pairs(
         ],
         axis=1,
     )
-    var = np.stack(
-        [np.asarray(detections.sigma_uv, np.float64)] * 2
-        + [np.asarray(detections.sigma_depth, np.float64)],
-        axis=1,
-    ) ** 2
+    var = (
+        np.stack(
+            [np.asarray(detections.sigma_uv, np.float64)] * 2
+            + [np.asarray(detections.sigma_depth, np.float64)],
+            axis=1,
+        )
+        ** 2
+    )
     distance = np.asarray(pairs.distance, np.float64).reshape(-1, 3)[idx]
     sigma_k = sigma_per_axis(pairs.sigma, len(keep))[idx]
     with np.errstate(all="ignore"):

@@ -211,7 +211,17 @@ def _validate(doc: dict) -> None:
         pytest.skip(f"no offline schema for Kubernetes {K8S_VERSION}: {exc}")
 
 
-MANIFESTS = sorted([*BASE.glob("*.yaml"), *OVERLAY.glob("*.yaml")])
+BATCH = K8S / "batch"
+MANIFESTS = sorted([*BASE.glob("*.yaml"), *OVERLAY.glob("*.yaml"), *BATCH.glob("*.yaml")])
+
+
+def test_batch_job_is_indexed_and_shards_by_its_index() -> None:
+    """The Indexed Job's pods each run one shard: the command's N is the completion count."""
+    (job,) = [d for p in _kustomize_resources(BATCH) for d in _docs(p)]
+    assert job["kind"] == "Job" and job["spec"]["completionMode"] == "Indexed"
+    command = " ".join(job["spec"]["template"]["spec"]["containers"][0]["args"])
+    assert f'--shard "${{JOB_COMPLETION_INDEX}}/{job["spec"]["completions"]}"' in command
+    assert "--data /data" in command and "--out /out" in command
 
 
 @pytest.mark.parametrize(

@@ -943,8 +943,10 @@ def default_float_environment() -> Iterator[None]:
         libm.fesetenv(saved)
 
 
-def test_openapi_fuzzing_finds_no_500(server: LiveServer) -> None:
-    """schemathesis against the app's own OpenAPI: positive and negative data, time-bounded."""
+def test_openapi_fuzzing_finds_nothing(server: LiveServer) -> None:
+    """schemathesis against the app's own OpenAPI, every check (``--checks all``: no 5xx,
+    status codes, content types, headers and bodies as documented, invalid data refused,
+    valid data accepted): positive and negative data, time-bounded."""
     schemathesis = pytest.importorskip("schemathesis")
     from hypothesis import HealthCheck, given, settings
 
@@ -976,10 +978,12 @@ def test_openapi_fuzzing_finds_no_500(server: LiveServer) -> None:
                     if time.monotonic() - started > FUZZ_BUDGET_S:
                         return
                     calls["n"] += 1
-                    response = case.call(base_url=server.url, timeout=30)
+                    try:
+                        response = case.call_and_validate(base_url=server.url, timeout=30)
+                    except Exception as exc:  # a check's finding (schemathesis FailureGroup)
+                        failures.append(f"{str(exc)[:600]}\n{case.as_curl_command()[:400]}")
+                        return
                     status = response.status_code
-                    if status >= 500 and status not in (503, 504):
-                        failures.append(f"{status} {case.as_curl_command()}")
                     if status >= 400:
                         assert response.json()["error"]["status"] == status, response.text
 
