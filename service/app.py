@@ -25,6 +25,7 @@ from fastapi.responses import (
 )
 from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.staticfiles import StaticFiles
 
 from monopair.pipeline import PipelineOptions
 
@@ -109,6 +110,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
     app.add_middleware(AccessMiddleware, metrics=metrics)  # outermost: logs the limits' errors
     _add_error_handlers(app)
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/", include_in_schema=False)
     async def index() -> HTMLResponse:

@@ -263,3 +263,79 @@ def test_missing_intrinsics_are_reported_on_the_page(
     assert "calib" in text
     assert not browser.find_element(By.ID, "drawing").is_displayed()
     screenshot(browser, "browser_missing_calib")
+
+
+def test_sample_button_detects_and_draws_the_latency_bar(
+    browser: webdriver.Chrome, server: str
+) -> None:
+    """One click: the shipped sample and its camera are sent, the drawing and the per-stage
+    latency bar come back."""
+    browser.get(server + "/")
+    browser.find_element(By.ID, "sample").click()
+    try:
+        wait_for_drawing(browser)
+    finally:
+        screenshot(browser, "browser_sample")
+    widths = browser.execute_script(
+        "return [...document.querySelectorAll('#latency-bar .stage')]"
+        ".map(d => d.getBoundingClientRect().width);"
+    )
+    assert len(widths) >= 4 and sum(widths) > 100
+    legend = browser.find_element(By.ID, "latency-legend").text
+    assert "inference" in legend and "pair_solve" in legend
+    assert page_errors(browser) == []
+
+
+def test_stream_mode_answers_frames_charts_latency_and_counts_drops(
+    browser: webdriver.Chrome,
+    server: str,
+    frame: tuple[Path, Path],
+    tmp_path: Path,
+) -> None:
+    """Several images over WS /v1/stream faster than the service answers: annotated frames
+    come back, the latency chart is drawn, and every frame is either answered or dropped."""
+    import shutil
+
+    image_path, calib_path = frame
+    copies = []
+    for k in range(3):
+        copies.append(tmp_path / f"frame{k}.png")
+        shutil.copyfile(image_path, copies[-1])
+    total = 40
+    browser.get(server + "/")
+    browser.find_element(By.ID, "calib").send_keys(str(calib_path))
+    browser.find_element(By.ID, "stream-files").send_keys("\n".join(str(p) for p in copies))
+    for field, value in (("stream-fps", "30"), ("stream-count", str(total)), ("score", "0")):
+        element = browser.find_element(By.ID, field)
+        element.clear()
+        element.send_keys(value)
+    browser.find_element(By.ID, "stream-start").click()
+    try:
+        WebDriverWait(browser, RESULT_TIMEOUT_S, poll_frequency=0.3).until(
+            lambda d: (
+                d.find_element(By.ID, "stream-state").text in ("done", "stopped")
+                or d.find_element(By.ID, "stream-state").text.startswith("closed")
+            )
+        )
+    finally:
+        screenshot(browser, "browser_stream")
+    assert browser.find_element(By.ID, "stream-state").text == "done"
+
+    def counter(name: str) -> int:
+        return int(browser.find_element(By.ID, f"stream-{name}").text.split()[-1])
+
+    answered, dropped = counter("answered"), counter("dropped")
+    assert counter("sent") == total and answered + dropped == total
+    assert answered > 0 and dropped > 0, (answered, dropped)
+    points = browser.execute_script(
+        "return Number(document.getElementById('stream-chart').dataset.points);"
+    )
+    assert points == min(answered, 60)
+    drawn = browser.execute_script(
+        "const c = document.getElementById('stream-frame');"
+        "const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;"
+        "let n = 0; for (let k = 0; k < d.length; k += 4) if (d[k] + d[k+1] + d[k+2] > 0) n++;"
+        "return [c.width, n];"
+    )
+    assert drawn[0] == 1242 and drawn[1] > 100_000  # the frame itself, boxes drawn on it
+    assert page_errors(browser) == []
