@@ -136,11 +136,14 @@ def _collect_pairs(pairs: PairConstraints, gi: NDArray, centre: NDArray, ratios:
     ratios.pair += (np.abs(pairs.distance[both] - truth) / sigma).tolist()
 
 
-def _quantile(values: list[float] | NDArray, axis: int | None = None) -> NDArray:
+def _quantile(
+    values: list[float] | list[list[float]] | NDArray, axis: int | None = None
+) -> NDArray:
+    """The 68.27% quantile (per column with ``axis=0``); ones when there are no samples."""
     arr = np.asarray(values, dtype=np.float64)
     if arr.size == 0:
         return np.ones(3 if axis is not None else ())
-    return np.quantile(arr, ONE_SIGMA, axis=axis)
+    return np.asarray(np.quantile(arr, ONE_SIGMA, axis=axis))
 
 
 class Frames:

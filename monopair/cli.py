@@ -124,6 +124,16 @@ def _eval(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("kitti.evaluate:eval_command"))
 
 
+def _adapt_bn(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "adapt-bn", help="re-estimate BatchNorm statistics on unlabelled real frames (AdaBN)"
+    )
+    p.add_argument("checkpoint", help="a checkpoint written by monopair train")
+    p.add_argument("--real", required=True, help="folder of unlabelled real frames")
+    p.add_argument("--out", required=True, help="the adapted checkpoint")
+    p.set_defaults(handler=_lazy("models.adapt:run"))
+
+
 def _calibrate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "calibrate",
@@ -238,6 +248,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _synth,
     _train,
     _export,
+    _adapt_bn,
     _calibrate,
     _eval,
     _detect,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 
 def stats(args: argparse.Namespace) -> int:
@@ -20,7 +21,7 @@ def shard(items: list[str], index: int, count: int) -> list[str]:
     return items[index::count]
 
 
-def _detect_video(args: argparse.Namespace, detector, options) -> int:  # type: ignore[no-untyped-def]
+def _detect_video(args: argparse.Namespace, detector: Any, options: Any) -> int:
     import sys
     from pathlib import Path
 

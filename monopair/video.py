@@ -88,7 +88,7 @@ def annotate_video(
             drawing = render_result(rgb, result, camera, detector.classes)
             if writer is None:
                 size = (drawing.shape[1], drawing.shape[0])
-                writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+                writer = cv2.VideoWriter(str(out), cv2.VideoWriter.fourcc(*"mp4v"), fps, size)
                 if not writer.isOpened():
                     raise OSError(f"cannot write an MP4 video to {out}")
             writer.write(np.ascontiguousarray(drawing[:, :, ::-1]))

@@ -151,7 +151,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     async def prometheus() -> Response:
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
-    detect_doc = {
+    detect_doc: dict[str, Any] = {
         "tags": ["detect"],
         "summary": "3D detection on one image",
         "description": (

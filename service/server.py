@@ -40,7 +40,7 @@ def protocol_with_header_timeout(timeout_s: float) -> type:
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
     class LimitedH11Protocol(H11Protocol):
-        def connection_made(self, transport):  # type: ignore[no-untyped-def]
+        def connection_made(self, transport):
             super().connection_made(transport)
             self.header_timer = self.loop.call_later(timeout_s, self._headers_too_slow)
 
@@ -53,7 +53,7 @@ def protocol_with_header_timeout(timeout_s: float) -> type:
             if self.cycle is not None:
                 self.header_timer.cancel()
 
-        def connection_lost(self, exc):  # type: ignore[no-untyped-def]
+        def connection_lost(self, exc):
             self.header_timer.cancel()
             super().connection_lost(exc)
 

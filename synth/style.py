@@ -113,9 +113,9 @@ def cast_shadows(
             continue
         cv2.fillConvexPoly(mask, np.round(uv).astype(np.int32), 1.0, cv2.LINE_AA)
     sigma = rng.uniform(1.5, 4.0)
-    mask = cv2.GaussianBlur(mask, (0, 0), sigma)
+    soft = cv2.GaussianBlur(mask, (0, 0), sigma)
     strength = rng.uniform(0.35, 0.7)
-    factor = 1.0 - strength * np.clip(mask, 0.0, 1.0)
+    factor = 1.0 - strength * np.clip(soft, 0.0, 1.0)
     image[:] = np.clip(image * factor[..., None], 0, 255).astype(np.uint8)
 
 

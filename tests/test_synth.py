@@ -161,10 +161,39 @@ def test_real_layout_appearance_is_frozen(kitti_root):
         assert hashlib.sha256(image.tobytes()).hexdigest() == digest, frame
 
 
+# Style 2 (synth/style.py, textured): the data the default model trains on
+# (monopair synth ... --style textured); the same frames, hashed the same way.
+FROZEN_TEXTURED = {
+    "000000": "637848ff54ae00bf3040f9395625dd91ba3f57f35fb9d8e5f5466b811464fd70",
+    "000125": "196693f862dedef4c7d20ee0338d01879518a572b1c902172581ca210295b29d",
+    "000250": "7e898fb8ea9300efad25eece4b3d158838bb6529ea8f9f93263e86c0f45a2d91",
+}
+
+
+def test_textured_style_is_frozen_and_differs_from_flat(kitti_root):
+    pytest.importorskip("skimage", reason="the textured style needs scikit-image")
+    ds = KittiDataset(kitti_root)
+    for frame, digest in FROZEN_TEXTURED.items():
+        args = (ds.label_path(frame), ds.calib_path(frame), frame)
+        image = render_layout(*args, seed=0, style="textured")
+        assert hashlib.sha256(image.tobytes()).hexdigest() == digest, frame
+        flat = render_layout(*args, seed=0)
+        # texture and light: more local detail than the flat shading
+        detail = lambda im: float(np.abs(np.diff(im.astype(np.int16), axis=1)).mean())  # noqa: E731
+        assert detail(image) > detail(flat)
+
+
+def test_unknown_style_is_refused(kitti_root):
+    ds = KittiDataset(kitti_root)
+    with pytest.raises(ValueError, match="unknown render style"):
+        render_layout(ds.label_path("000000"), ds.calib_path("000000"), "000000", 0, style="oil")
+
+
 def test_layouts_keep_labels_calibs_and_split_byte_identical(kitti_root, tmp_path):
     out = tmp_path / "real"
-    frames = synth_layouts(kitti_root, out, seed=0, workers=1, limit=4)
+    frames = synth_layouts(kitti_root, out, seed=0, workers=1, limit=4, style="textured")
     assert frames == ["000000", "000001", "000002", "000003"]
+    assert (out / "STYLE").read_text() == "textured 2 seed 0\n"
     for frame in frames:
         for sub in ("label_2", "calib"):
             src = kitti_root / "training" / sub / f"{frame}.txt"

@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
+from models.runtime import DEFAULT_MODEL
 from monopair.cli import main
 from monopair.commands import shard
 from monopair.video import camera_from_fov, read_frames
 from synth.scene import ProceduralConfig, render_procedural
 
-MODEL = Path(os.environ.get("MONOPAIR_TEST_MODEL", "models/weights/monopair_effnet_lite0.onnx"))
+MODEL = Path(os.environ.get("MONOPAIR_TEST_MODEL", DEFAULT_MODEL))
 KITTI_P2 = "P2: 721.5377 0 609.5593 44.85728 0 721.5377 172.854 0.2163791 0 0 1 0.002745884"
 
 

@@ -1,0 +1,98 @@
+"""Sigma calibration (``monopair calibrate``): scales, coverage, the refinement verdict, and
+the decoder applying what the model's metadata says."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_targets import H_IN, LAYOUT, P_IN, W_IN, outputs_from_targets, scene
+
+from kitti.io import KittiObject
+from models.decode import DecodeConfig, SigmaScale, decode
+from models.targets import encode
+from models.types import Calibration
+from monopair.calibrate import Ratios, _collect_pairs, match, refinement_verdict
+
+
+def _decode(scale: SigmaScale):
+    t = encode(scene(), P_IN, LAYOUT)
+    config = DecodeConfig(score_threshold=0.5, sigma_scale=scale)
+    return decode(
+        outputs_from_targets(t), LAYOUT, Calibration(P_IN), np.eye(3), (W_IN, H_IN), config
+    )
+
+
+def test_decoder_applies_the_sigma_scales():
+    plain, plain_pairs = _decode(SigmaScale())
+    scaled, pairs = _decode(SigmaScale(depth=2.0, offset_3d=0.5, pair=(1.0, 3.0, 0.25)))
+    np.testing.assert_allclose(scaled.sigma_depth, 2.0 * plain.sigma_depth)
+    np.testing.assert_allclose(scaled.sigma_uv, 0.5 * plain.sigma_uv)
+    assert pairs.sigma.shape == (len(pairs), 3)
+    np.testing.assert_allclose(pairs.sigma, plain_pairs.sigma * [1.0, 3.0, 0.25])
+    np.testing.assert_allclose(scaled.location, plain.location)  # sigmas only
+
+
+def test_sigma_scale_json_round_trip_and_validation():
+    scale = SigmaScale(depth=0.6, offset_3d=1.4, pair=(0.3, 0.5, 0.9), location=1.2)
+    assert SigmaScale.from_json(scale.to_json()) == scale
+    for bad in ({"depth": -1}, {"pair": [1, 1]}, {"location": float("nan")}):
+        raw = json.loads(scale.to_json()) | bad
+        with pytest.raises(ValueError):
+            SigmaScale.from_json(json.dumps(raw))
+
+
+def test_coverage_counts_ratios_within_k_sigma():
+    ratios = Ratios(depth=[0.5, 1.5, 2.5, 3.5], offset_3d=[0.1] * 4, pair=[[0.5, 2.0, 4.0]] * 2)
+    cov = ratios.coverage()
+    assert cov["sigma_z"] == {"n": 4, "1sigma": 0.25, "2sigma": 0.5, "3sigma": 0.75}
+    assert cov["sigma_k_x"]["1sigma"] == 1.0 and cov["sigma_k_y"]["1sigma"] == 0.0
+    assert cov["sigma_k_z"]["3sigma"] == 0.0 and cov["location_sigma_x"]["n"] == 0
+
+
+def test_perfect_pairs_have_zero_error():
+    dets, pairs = _decode(SigmaScale())
+    objs = scene()
+    labels = [
+        KittiObject(
+            type=["Car", "Pedestrian", "Cyclist"][c], truncated=0.0, occluded=0, alpha=float(a),
+            bbox=tuple(b), dims=tuple(d), location=tuple(l), rotation_y=float(r),
+        )
+        for c, a, b, d, l, r in zip(objs.cls, objs.alpha, objs.bbox, objs.dims, objs.location,
+                                    objs.rotation_y, strict=True)
+    ]  # fmt: skip
+    gi = match(dets, labels, LAYOUT.classes)
+    assert sorted(gi.tolist()) == [0, 1, 2, 3]
+    from monopair.calibrate import _centres
+
+    ratios = Ratios()
+    _collect_pairs(pairs, gi, _centres(labels), ratios)
+    assert len(ratios.pair) == len(pairs) > 0
+    np.testing.assert_allclose(ratios.pair, 0.0, atol=1e-3)
+
+
+def test_match_is_greedy_by_score_and_same_class():
+    from models.types import Detections
+
+    det = Detections.empty()
+    det = type(det)(
+        cls=np.array([0, 0, 1]), score=np.array([0.5, 0.9, 0.8]),
+        bbox=np.array([[0, 0, 10, 10], [1, 1, 10, 10], [0, 0, 10, 10]], float),
+        dims=np.ones((3, 3)), location=np.ones((3, 3)), rotation_y=np.zeros(3), alpha=np.zeros(3),
+    )  # fmt: skip
+    gt = [KittiObject("Car", 0.0, 0, 0.0, (0, 0, 10, 10), (1, 1, 1), (0, 0, 5), 0.0)]
+    assert match(det, gt, ("Car", "Pedestrian", "Cyclist")).tolist() == [-1, 0, -1]
+
+
+def _report(ap: float) -> dict:
+    cells = {"AP40": [ap, ap, ap]}
+    metric = {"bev": cells, "3d": cells}
+    return {"Car": {"loose": metric, "strict": metric}}
+
+
+def test_refinement_default_follows_the_measured_gain():
+    better = refinement_verdict({"off": _report(10.0), "on": _report(11.0)}, 100)
+    assert better["default"] is True and better["car_gain_sum"] == pytest.approx(8.0)
+    worse = refinement_verdict({"off": _report(10.0), "on": _report(9.5)}, 100)
+    assert worse["default"] is False and worse["delta"]["Car"]["3d@0.7"] == [-0.5] * 3
