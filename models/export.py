@@ -105,9 +105,15 @@ def export(
     with torch.no_grad():
         want = [t.numpy() for t in model(example)]
     errors = {}
+    outputs = dict(zip(names, got, strict=True))
+    heat_torch = want[names.index("heatmap")].reshape(-1)
     for name, g, w in zip(names, got, want, strict=True):
         if name == PEAK_INDICES:
-            continue  # ties may order differently; scores are compared instead
+            continue  # ties may order (and pick) differently; checked through the scores
+        if name == PEAK_SCORES:
+            # ORT's peaks must carry torch's heatmap values at ORT's indices: a near-flat
+            # heatmap (an untrained net) has ties whose max-pool winner may differ by 1 ulp
+            w = heat_torch[outputs[PEAK_INDICES].reshape(-1)].reshape(g.shape)
         errors[name] = float(np.max(np.abs(g.astype(np.float64) - w.astype(np.float64))))
         scale = max(1.0, float(np.max(np.abs(w))))
         if errors[name] > atol * scale:

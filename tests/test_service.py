@@ -395,7 +395,8 @@ BAD_REQUESTS: list[tuple[str, dict[str, Any], int, str, str | None]] = [
      None),
     ("json bad base64", {"json": {"image": "***", **PINHOLE}}, 422, "invalid_image", "image"),
     ("json no image", {"json": dict(PINHOLE)}, 422, "missing_field", "image"),
-    ("json unknown", {"json": {"image": "", "fx": 1, "extra": 1}}, 422, "unknown_field", "extra"),
+    ("json unknown", {"json": {"image": "a", "fx": 1, "extra": 1}}, 422, "unknown_field", "extra"),
+    ("json empty image", {"json": {"image": "", **PINHOLE}}, 422, "invalid_field", "image"),
 ]  # fmt: skip
 
 

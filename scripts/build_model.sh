@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# From a training checkpoint to the committed default model, measured (the model card's
+# numbers): export, calibrate the sigmas and decide the refinement default, int8, accuracy.
+#   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 [REAL_DEV_ROOT]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ckpt=$1 data=$2 real=${3:-}
+fp32=models/weights/monopair_lite.onnx
+int8=models/weights/monopair_lite_int8.onnx
+py=.venv/bin/python
+real_args=()
+if [ -n "$real" ]; then real_args=(--real "$real"); fi
+.venv/bin/monopair export "$ckpt" "$fp32"
+.venv/bin/monopair calibrate "$fp32" --data "$data" --train-frames 400 --json docs/calibration.json
+$py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8"
+$py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
+    --json docs/accuracy.json | tee runs/accuracy_fp32.md
+$py -m bench.accuracy --data "$data" --limit 800 --json runs/fp32_800.json > /dev/null
+$py -m bench.accuracy --data "$data" --limit 800 --model "$int8" --json runs/int8_800.json > /dev/null
+$py -m bench.quantize --verdict runs/fp32_800.json runs/int8_800.json || true
