@@ -50,9 +50,9 @@ class Ratios:
     pair: list[list[float]] = field(default_factory=list)  # (n, 3)
     location: list[list[float]] = field(default_factory=list)  # (n, 3) refined objects
 
-    def coverage(self) -> dict[str, dict[str, float | int]]:
+    def coverage(self) -> dict[str, dict[str, float | int | None]]:
         """Share of samples within 1, 2, 3 sigma, per quantity (pair and location per axis)."""
-        out: dict[str, dict[str, float | int]] = {}
+        out: dict[str, dict[str, float | int | None]] = {}
         series = {"sigma_z": np.asarray(self.depth), "sigma_uv": np.asarray(self.offset_3d)}
         for name, values in (("sigma_k", self.pair), ("location_sigma", self.location)):
             arr = np.asarray(values).reshape(-1, 3)
@@ -60,7 +60,7 @@ class Ratios:
                 series[f"{name}_{axis}"] = arr[:, a]
         for name, r in series.items():
             out[name] = {"n": int(r.size)} | {
-                f"{k}sigma": float(np.mean(r <= k)) if r.size else float("nan") for k in (1, 2, 3)
+                f"{k}sigma": float(np.mean(r <= k)) if r.size else None for k in (1, 2, 3)
             }
         return out
 

@@ -49,6 +49,7 @@ def test_coverage_counts_ratios_within_k_sigma():
     assert cov["sigma_z"] == {"n": 4, "1sigma": 0.25, "2sigma": 0.5, "3sigma": 0.75}
     assert cov["sigma_k_x"]["1sigma"] == 1.0 and cov["sigma_k_y"]["1sigma"] == 0.0
     assert cov["sigma_k_z"]["3sigma"] == 0.0 and cov["location_sigma_x"]["n"] == 0
+    assert cov["location_sigma_x"]["1sigma"] is None  # no samples: JSON null, not NaN
 
 
 def test_perfect_pairs_have_zero_error():
