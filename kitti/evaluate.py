@@ -283,7 +283,7 @@ def _edge_rank(gt_of_edge: IntArray, gt_frame: IntArray) -> IntArray:
 def _rank_slices(rank: IntArray) -> list[tuple[int, int]]:
     if len(rank) == 0:
         return []
-    bounds = np.searchsorted(rank, np.arange(int(rank.max()) + 2))
+    bounds = np.searchsorted(rank, np.arange(int(np.max(rank)) + 2))
     return [(int(bounds[r]), int(bounds[r + 1])) for r in range(len(bounds) - 1)]
 
 

@@ -117,7 +117,7 @@ def load_real_frames(
 
 def photometric_jitter(image: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
     """Brightness, contrast, saturation, blur and sensor noise, each at random strength."""
-    x = image.astype(np.float32)
+    x: NDArray = image.astype(np.float32)
     grey = x.mean(axis=2, keepdims=True)
     x = grey + (x - grey) * rng.uniform(0.6, 1.4)  # saturation
     x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean() * rng.uniform(0.7, 1.3)

@@ -81,7 +81,7 @@ def _scatter_jacobian(
 ) -> FloatArray:
     """Dense (3 R, 3 V) Jacobian from 3x3 blocks: blocks[k] at residual triple rows[k] and
     vertex[k]. The (row, vertex) pairs must be distinct (edges join two different vertices)."""
-    n_rows = int(rows.max()) + 1 if rows.size else 0
+    n_rows = int(np.max(rows)) + 1 if rows.size else 0
     J = np.zeros((n_rows, 3, n_vertices, 3))
     J[rows, :, vertex] = blocks
     return J.reshape(n_rows * 3, n_vertices * 3)
