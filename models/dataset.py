@@ -65,6 +65,16 @@ class Augment:
     real_blend: float = 0.0
 
 
+def read_letterboxed(path: Path, size: tuple[int, int]) -> tuple[NDArray[np.uint8], NDArray]:
+    """An image file as RGB letterboxed to ``size`` (w, h), and the original -> input affine."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    A = letterbox_affine((bgr.shape[1], bgr.shape[0]), size)
+    rgb = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8)
+    return warp_image(rgb, A, size), A
+
+
 def load_frames(
     root: str | Path,
     split: str | None,
@@ -78,17 +88,11 @@ def load_frames(
     size = (layout.input_width, layout.input_height)
     out = []
     for frame in tqdm(frames, desc=f"load {split or 'all'}", unit="frame", disable=not progress):
-        path = ds.image_path(frame)
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise FileNotFoundError(f"cannot read image {path}")
-        A = letterbox_affine((bgr.shape[1], bgr.shape[0]), size)
+        image, A = read_letterboxed(ds.image_path(frame), size)
         objects, dontcare = objects_from_labels(ds.label(frame), layout.classes)
         out.append(
             Frame(
-                image=warp_image(
-                    np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8), A, size
-                ),
+                image=image,
                 objects=replace(objects, bbox=geometry.apply_affine_boxes(A, objects.bbox)),
                 dontcare=geometry.apply_affine_boxes(A, dontcare),
                 P=geometry.transform_projection(A, ds.calib(frame).camera.P),
@@ -105,14 +109,8 @@ def load_real_frames(
     if not paths:
         raise FileNotFoundError(f"{folder}: no .png/.jpg images for real_frames")
     size = (layout.input_width, layout.input_height)
-    out = []
-    for path in tqdm(paths, desc="load real frames", unit="frame", disable=not progress):
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise FileNotFoundError(f"cannot read image {path}")
-        A = letterbox_affine((bgr.shape[1], bgr.shape[0]), size)
-        out.append(warp_image(np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8), A, size))
-    return np.stack(out)
+    bar = tqdm(paths, desc="load real frames", unit="frame", disable=not progress)
+    return np.stack([read_letterboxed(path, size)[0] for path in bar])
 
 
 def photometric_jitter(image: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
