@@ -27,6 +27,7 @@ from tqdm import tqdm
 from kitti.dataset import KittiDataset
 from kitti.evaluate import evaluate_kitti
 from kitti.io import KittiObject
+from kitti.iou import box2d_overlap_matrix
 from kitti.stats import PairStats
 from monopair.images import decode_image
 from monopair.pipeline import Detector, PipelineOptions, to_kitti_objects
@@ -42,15 +43,6 @@ ALLOWED_OVERLAP = {
 }
 
 
-def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 4) x (M, 4) 2D IoU."""
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area = lambda x: np.prod(x[:, 2:] - x[:, :2], axis=1)  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
-
-
 def false_positives(gt: list[KittiObject], pred: list[KittiObject], threshold: float) -> int:
     """Detections scoring >= threshold that overlap no label of their class (or a neighbour
     class or DontCare) at 2D IoU >= 0.5."""
@@ -59,7 +51,7 @@ def false_positives(gt: list[KittiObject], pred: list[KittiObject], threshold: f
         if det.score < threshold:
             continue
         boxes = [g.bbox for g in gt if g.type in ALLOWED_OVERLAP.get(det.type, (det.type,))]
-        if not boxes or _box_iou(np.array([det.bbox]), np.array(boxes)).max() < 0.5:
+        if not boxes or box2d_overlap_matrix([det.bbox], boxes).max() < 0.5:
             count += 1
     return count
 

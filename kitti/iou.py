@@ -44,6 +44,14 @@ def box2d_overlap(
     return out
 
 
+def box2d_overlap_matrix(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """IoU of every box of ``a`` (N, 4) with every box of ``b`` (M, 4): (N, M)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    pairs = box2d_overlap(np.repeat(a, len(b), axis=0), np.tile(b, (len(a), 1)))
+    return pairs.reshape(len(a), len(b))
+
+
 def bev_corners(location: ArrayLike, dims_hwl: ArrayLike, rotation_y: ArrayLike) -> FloatArray:
     """Ground-plane rectangles (N, 4, 2) as (x, z) corners, the devkit's ``toPolygon``."""
     loc = np.asarray(location, dtype=np.float64).reshape(-1, 3)

@@ -28,10 +28,12 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from kitti.dataset import KittiDataset
-from kitti.evaluate import evaluate_kitti
+from kitti.evaluate import OVERLAPS, evaluate_kitti
 from kitti.io import KittiObject
+from kitti.iou import box2d_overlap_matrix
 from models import geometry
 from models.decode import SigmaScale
+from models.runtime import METADATA_PREFIX
 from models.types import Calibration, Detections, PairConstraints, sigma_per_axis
 
 from .images import decode_image
@@ -65,15 +67,6 @@ class Ratios:
         return out
 
 
-def _box_iou(a: NDArray, b: NDArray) -> NDArray:
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
-    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
-
-
 def match(detections: Detections, labels: list[KittiObject], classes: tuple[str, ...]) -> NDArray:
     """For each detection the index of its label (same class, 2D IoU >= 0.5, greedy by
     score), or -1."""
@@ -82,7 +75,7 @@ def match(detections: Detections, labels: list[KittiObject], classes: tuple[str,
         return out
     gt_boxes = np.array([g.bbox for g in labels], dtype=np.float64)
     gt_cls = np.array([classes.index(g.type) if g.type in classes else -1 for g in labels])
-    iou = _box_iou(detections.bbox, gt_boxes)
+    iou = box2d_overlap_matrix(detections.bbox, gt_boxes)
     iou[detections.cls[:, None] != gt_cls[None, :]] = 0.0
     taken = np.zeros(len(labels), dtype=bool)
     for d in np.argsort(-detections.score, kind="stable"):
@@ -211,12 +204,12 @@ def refinement_verdict(reports: dict, frames: int) -> dict:
     for cls in reports["off"]:
         delta[cls] = {}
         for setting, metric in CELLS:
-            iou = "0.7" if setting == "strict" and cls == "Car" else "0.5"
-            if cls != "Car":
-                iou = "0.5" if setting == "strict" else "0.25"
+            iou = OVERLAPS[setting][cls][1 if metric == "bev" else 2]  # (bbox, bev, 3d)
             off = reports["off"][cls][setting][metric]["AP40"]
             on = reports["on"][cls][setting][metric]["AP40"]
-            delta[cls][f"{metric}@{iou}"] = [round(b - a, 3) for a, b in zip(off, on, strict=True)]
+            delta[cls][f"{metric}@{iou:g}"] = [
+                round(b - a, 3) for a, b in zip(off, on, strict=True)
+            ]
     car_gain = sum(sum(v[1:]) for v in delta["Car"].values())
     return {"default": bool(car_gain > 0), "car_gain_sum": round(car_gain, 3), "delta": delta,
             "frames": frames}  # fmt: skip
@@ -258,11 +251,10 @@ def main(args: argparse.Namespace) -> int:
         "raw_coverage_train": raw.coverage(),
         "coverage_val": ratios.coverage(),
     }
-    prefix = "monopair."
     entries = {
-        f"{prefix}sigma_scale": scale.to_json(),
-        f"{prefix}refinement": json.dumps(verdict, sort_keys=True),
-        f"{prefix}calibration": json.dumps(calibration, sort_keys=True),
+        f"{METADATA_PREFIX}sigma_scale": scale.to_json(),
+        f"{METADATA_PREFIX}refinement": json.dumps(verdict, sort_keys=True),
+        f"{METADATA_PREFIX}calibration": json.dumps(calibration, sort_keys=True),
     }
     write_metadata(model, Path(args.out or model), entries)
     print(f"sigma scales: {scale.to_json()}")
