@@ -46,6 +46,9 @@ class ModelInfo:
     metadata: dict[str, str]
     sha256: str = ""
     outputs: list[str] = field(default_factory=list)
+    # parsed once from the metadata at load (``calibration_from_metadata``)
+    sigma_scale: SigmaScale = SigmaScale()  # 1 where the model was never calibrated
+    refinement: dict = field(default_factory=dict)  # what ``monopair calibrate`` measured
 
     @property
     def variant(self) -> str:
@@ -56,20 +59,20 @@ class ModelInfo:
         return float(self.metadata.get("training_focal", "0") or 0)
 
     @property
-    def sigma_scale(self) -> SigmaScale:
-        """The calibration of the sigmas (1 where the model was never calibrated)."""
-        text = self.metadata.get("sigma_scale")
-        return SigmaScale.from_json(text) if text else SigmaScale()
-
-    @property
-    def refinement(self) -> dict:
-        """What ``monopair calibrate`` measured of the pair refinement on val (or {})."""
-        return json.loads(self.metadata.get("refinement", "{}") or "{}")
-
-    @property
     def refine_default(self) -> bool:
         """Refine unless asked otherwise? The measured verdict; the paper's yes if unmeasured."""
         return bool(self.refinement.get("default", True))
+
+
+def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict]:
+    """The sigma scales and the refinement verdict ``monopair calibrate`` stored (defaults
+    when absent); raises ValueError / KeyError / TypeError on malformed entries."""
+    text = meta.get("sigma_scale")
+    scale = SigmaScale.from_json(text) if text else SigmaScale()
+    refinement = json.loads(meta.get("refinement", "{}") or "{}")
+    if not isinstance(refinement, dict):
+        raise TypeError(f"refinement must be a JSON object, got {type(refinement).__name__}")
+    return scale, refinement
 
 
 def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
@@ -120,10 +123,9 @@ class OnnxModel:
             check_compatible(expected, layout)
         except LayoutMismatch as exc:
             raise ModelError(f"{path}: {exc}") from exc
-        probe = ModelInfo(str(path), layout, meta)
         try:
-            probe.sigma_scale, probe.refine_default  # noqa: B018 (parse now, fail at load)
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            sigma_scale, refinement = calibration_from_metadata(meta)
+        except (ValueError, KeyError, TypeError) as exc:
             raise ModelError(f"{path}: bad calibration metadata: {exc}") from exc
         if meta.get("layout_hash") != layout.hash:
             raise ModelError(
@@ -138,7 +140,9 @@ class OnnxModel:
             raise ModelError(f"{path}: input shape {shape} does not match the layout's input size")
         self.input_name = self.session.get_inputs()[0].name
         self.layout = layout
-        self.info = ModelInfo(str(path), layout, meta, _sha256(path), self.outputs)
+        self.info = ModelInfo(
+            str(path), layout, meta, _sha256(path), self.outputs, sigma_scale, refinement
+        )
 
     def run(self, batch: NDArray[np.uint8]) -> dict[str, NDArray]:
         """Run a (1, 3, H, W) uint8 RGB batch; outputs by name."""

@@ -179,7 +179,7 @@ def fit_scales(train: Frames, options: PipelineOptions) -> tuple[SigmaScale, Rat
 
 
 def set_scale(detector: Detector, scale: SigmaScale) -> None:
-    detector.model.info.metadata["sigma_scale"] = scale.to_json()
+    detector.model.info.sigma_scale = scale
 
 
 def measure_val(val: Frames, options: PipelineOptions) -> tuple[Ratios, dict]:
