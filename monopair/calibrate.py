@@ -40,6 +40,7 @@ from .images import decode_image
 from .pipeline import DetectionResult, Detector, PipelineOptions, to_kitti_objects
 
 ONE_SIGMA = 0.6827
+SHARES = ("1sigma", "2sigma", "3sigma")  # the coverage keys
 CELLS = (("loose", "bev"), ("loose", "3d"), ("strict", "bev"), ("strict", "3d"))  # @0.5, @0.7
 
 
@@ -260,9 +261,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"sigma scales: {scale.to_json()}")
     print("coverage on val (1 / 2 / 3 sigma):")
     for name, c in calibration["coverage_val"].items():
-        print(
-            f"  {name:18s} n={c['n']:6d}  {c['1sigma']:.3f} / {c['2sigma']:.3f} / {c['3sigma']:.3f}"
-        )
+        shares = " / ".join("-" if c[k] is None else f"{c[k]:.3f}" for k in SHARES)
+        print(f"  {name:18s} n={c['n']:6d}  {shares}")
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
     print(
         f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']})"
