@@ -290,7 +290,7 @@ def _mime(request: Request) -> str:
 
 
 def _query_option_parameters() -> list[dict[str, Any]]:
-    schema = DetectFields.model_json_schema()["properties"]
+    schema = QueryOptions.model_json_schema()["properties"]
     return [
         {"name": name, "in": "query", "required": False, "schema": schema[name]}
         for name in QUERY_OPTIONS
