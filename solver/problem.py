@@ -76,6 +76,17 @@ def valid_pair_mask(pairs: PairConstraints, n_detections: int) -> NDArray[np.boo
         return in_range & np.all(np.isfinite(distance), axis=1) & good_sigma
 
 
+def observations(detections: Detections) -> FloatArray:
+    """Every detection's network (u~, v~, z~): (N, 3), a new array."""
+    return np.concatenate(
+        [
+            np.asarray(detections.center_uv, np.float64).reshape(-1, 2),
+            np.asarray(detections.depth, np.float64).reshape(-1, 1),
+        ],
+        axis=1,
+    )
+
+
 def gate_pairs(
     detections: Detections, pairs: PairConstraints, P: FloatArray, keep: NDArray[np.bool_],
     chi2: float,
@@ -89,13 +100,7 @@ def gate_pairs(
         return keep
     i = np.asarray(pairs.i, np.int64).reshape(-1)[idx]
     j = np.asarray(pairs.j, np.int64).reshape(-1)[idx]
-    obs = np.concatenate(
-        [
-            np.asarray(detections.center_uv, np.float64).reshape(-1, 2),
-            np.asarray(detections.depth, np.float64).reshape(-1, 1),
-        ],
-        axis=1,
-    )
+    obs = observations(detections)
     var = (
         np.stack(
             [np.asarray(detections.sigma_uv, np.float64)] * 2
@@ -140,13 +145,7 @@ def build_graph(
     i = np.asarray(pairs.i, np.int64).reshape(-1)[keep]
     j = np.asarray(pairs.j, np.int64).reshape(-1)[keep]
     index = np.unique(np.concatenate([i, j]))
-    observed = np.concatenate(
-        [
-            np.asarray(detections.center_uv, np.float64).reshape(-1, 2)[index],
-            np.asarray(detections.depth, np.float64).reshape(-1, 1)[index],
-        ],
-        axis=1,
-    )
+    observed = observations(detections)[index]
     return PairGraph(
         P=np.array(P, dtype=np.float64),
         detection_index=index,
