@@ -10,7 +10,7 @@ import argparse
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +45,8 @@ class TrainConfig:
     # folder of unlabelled real frames for Augment.real_blend (None: no real frames)
     real_frames: str | None = None
     pair_sigma_channels: int = 3  # 3: sigma^k per axis of k^v; 1: the paper's scalar
+    # checkpoint whose weights start this run (a second stage); optimizer and schedule restart
+    init_from: str | None = None
 
     @classmethod
     def from_file(cls, path: str | Path) -> TrainConfig:
@@ -144,6 +146,19 @@ def load_network(checkpoint: str | Path) -> tuple[MonoPairNet, dict]:
     return net.eval(), state
 
 
+def init_weights(net: MonoPairNet, checkpoint: str | Path) -> None:
+    """Load a previous stage's weights into ``net``: same layout and backbone, any freezing."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    check_compatible(net.layout, Layout.from_json(state["layout"]))
+    theirs = NetworkConfig.from_dict(state["network"])
+    if replace(theirs, frozen_blocks=0) != replace(net.cfg, frozen_blocks=0):
+        raise ValueError(
+            f"{checkpoint}: network {theirs} differs from this run's {net.cfg} "
+            "(only frozen_blocks may change between stages)"
+        )
+    net.load_state_dict(state["model"])
+
+
 def train(
     cfg: TrainConfig, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True
 ) -> Path:
@@ -188,6 +203,9 @@ def train(
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         start_epoch = state["epoch"] + 1
+    elif cfg.init_from:
+        init_weights(net, cfg.init_from)
+        data_info["init_from"] = cfg.init_from
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     total = cfg.epochs * len(loader)
     log_path = out / "log.csv"

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from models.geometry import backproject
 
-from .uncertainty import backproject_jacobian
+from .uncertainty import backproject_jacobian_entries
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -51,22 +51,32 @@ def pair_residuals(
     p = 0.5 * (c[:M] + c[M:])
     rho = np.hypot(p[:, 0], p[:, 2])
     cos, sin = p[:, 2] / rho, p[:, 0] / rho
-    q = np.stack([cos * d[:, 0] - sin * d[:, 2], d[:, 1], sin * d[:, 0] + cos * d[:, 2]], axis=1)
+    q = np.empty((M, 3))
+    q[:, 0] = cos * d[:, 0] - sin * d[:, 2]
+    q[:, 1] = d[:, 1]
+    q[:, 2] = sin * d[:, 0] + cos * d[:, 2]
     r = np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(q)
     if not jacobian:
         return r, None, None
-    R = np.zeros((M, 3, 3))  # eq. 4
-    R[:, 0, 0] = R[:, 2, 2] = cos
-    R[:, 0, 2], R[:, 2, 0], R[:, 1, 1] = -sin, sin, 1.0
-    via_gamma = np.zeros((M, 3, 3))  # 1/2 (dR/dgamma d)(dgamma/dp)^T, rows 0 and 2, cols 0 and 2
+    # G = dq/dc = 1/2 (dR/dgamma d)(dgamma/dp)^T + t R (eq. 4), t = +1 for c_i and -1 for c_j,
+    # rows i then j: with a = -q_z / (2 rho) and b = q_x / (2 rho), G = [[cos (a + t), 0,
+    # -sin (a + t)], [0, t, 0], [b cos + t sin, 0, t cos - b sin]]; then J = -sgn(q) G B.
+    t = np.repeat([1.0, -1.0], M)
+    cos2, sin2 = np.tile(cos, 2), np.tile(sin, 2)
     half_over_rho = 0.5 / rho
-    via_gamma[:, 0, 0::2] = (-q[:, 2] * half_over_rho)[:, None] * np.stack([cos, -sin], axis=1)
-    via_gamma[:, 2, 0::2] = (q[:, 0] * half_over_rho)[:, None] * np.stack([cos, -sin], axis=1)
-    B = backproject_jacobian(P, s[:, 0], s[:, 1], s[:, 2])  # dc/ds, (2M, 3, 3)
-    minus_sgn = -np.sign(q)[:, :, None]
-    J_i = minus_sgn * ((via_gamma + R) @ B[:M])
-    J_j = minus_sgn * ((via_gamma - R) @ B[M:])
-    return r, J_i, J_j
+    a_t = np.tile(-q[:, 2] * half_over_rho, 2) + t
+    b = np.tile(q[:, 0] * half_over_rho, 2)
+    g00, g02 = cos2 * a_t, -sin2 * a_t
+    g20, g22 = b * cos2 + t * sin2, t * cos2 - b * sin2
+    dx_du, dx_dv, dx_dz, dy_dv, dy_dz = backproject_jacobian_entries(
+        P, s[:, 0], s[:, 1], s[:, 2]
+    )  # B = dc/ds (eq. 2)
+    J = np.zeros((2 * M, 3, 3))
+    J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = g00 * dx_du, g00 * dx_dv, g00 * dx_dz + g02
+    J[:, 1, 1], J[:, 1, 2] = t * dy_dv, t * dy_dz
+    J[:, 2, 0], J[:, 2, 1], J[:, 2, 2] = g20 * dx_du, g20 * dx_dv, g20 * dx_dz + g22
+    J *= -np.sign(np.tile(q, (2, 1)))[:, :, None]
+    return r, J[:M], J[M:]
 
 
 def location_residuals(s: ArrayLike, s_observed: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -74,17 +84,6 @@ def location_residuals(s: ArrayLike, s_observed: ArrayLike) -> tuple[FloatArray,
     sv = np.asarray(s, dtype=np.float64).reshape(-1, 3)
     r = np.asarray(s_observed, dtype=np.float64).reshape(-1, 3) - sv
     return r, np.broadcast_to(-np.eye(3), (sv.shape[0], 3, 3))
-
-
-def _scatter_jacobian(
-    n_vertices: int, rows: IntArray, vertex: IntArray, blocks: FloatArray
-) -> FloatArray:
-    """Dense (3 R, 3 V) Jacobian from 3x3 blocks: blocks[k] at residual triple rows[k] and
-    vertex[k]. The (row, vertex) pairs must be distinct (edges join two different vertices)."""
-    n_rows = int(np.max(rows)) + 1 if rows.size else 0
-    J = np.zeros((n_rows, 3, n_vertices, 3))
-    J[rows, :, vertex] = blocks
-    return J.reshape(n_rows * 3, n_vertices * 3)
 
 
 def cauchy_edges(
@@ -153,9 +152,14 @@ class PairDistanceCost(pyceres.CostFunction):
         self.cauchy_c2 = None if robust_scale is None else robust_scale**2 * sigma3.sum(axis=1)
         self.n_vertices = int(sum(vertices_per_block))
         self._cols = np.cumsum([0, *(3 * n for n in vertices_per_block)])
-        edges = np.arange(self.edge_i.shape[0])
-        self._rows = np.concatenate([edges, edges])
-        self._vertex = np.concatenate([self.edge_i, self.edge_j])
+        # flat positions of the (2M, 3, 3) blocks dr_e/ds_i, dr_e/ds_j in the dense (3M, 3V)
+        # Jacobian, and the row weights of those blocks (edges join two distinct vertices)
+        M, n3 = self.edge_i.shape[0], 3 * self.n_vertices
+        row = 3 * np.tile(np.arange(M), 2)[:, None, None] + np.arange(3)[None, :, None]
+        col = 3 * np.concatenate([self.edge_i, self.edge_j])[:, None, None] + np.arange(3)
+        self._scatter = (row * n3 + col).reshape(-1)
+        self._block_weight = np.tile(self.sqrt_weight.reshape(M, 3), (2, 1))[:, :, None]
+        self._jacobian_shape = (3 * M, n3)
         self.set_num_residuals(3 * self.edge_i.shape[0])
         self.set_parameter_block_sizes([3 * n for n in vertices_per_block])
 
@@ -167,9 +171,9 @@ class PairDistanceCost(pyceres.CostFunction):
         rw = self.sqrt_weight * r.reshape(-1)
         J = None
         if J_i is not None and J_j is not None:
-            blocks = np.concatenate([J_i, J_j])
-            J = _scatter_jacobian(self.n_vertices, self._rows, self._vertex, blocks)
-            J = self.sqrt_weight[:, None] * J
+            J = np.zeros(self._jacobian_shape)
+            blocks = self._block_weight * np.concatenate([J_i, J_j])
+            J.reshape(-1)[self._scatter] = blocks.reshape(-1)
         if self.cauchy_c2 is not None:
             return cauchy_edges(rw, J, self.cauchy_c2)
         return rw, J

@@ -73,6 +73,36 @@ def test_resume_continues_from_the_last_epoch(smoke_run, tmp_path):
     assert {row.split(",")[0] for row in after[before:]} == {"2"}  # only epoch index 2 was trained
 
 
+def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path):
+    import torch
+
+    from models.network import MonoPairNet, NetworkConfig
+    from models.train import TrainConfig, init_weights
+
+    run, _ = smoke_run
+    first = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    cfg = TrainConfig.from_file("configs/smoke.json")
+    net = MonoPairNet(cfg.layout(), cfg.network)
+    init_weights(net, run / "last.pt")
+    for name, value in net.state_dict().items():
+        assert torch.equal(value, first["model"][name]), name
+    wider = MonoPairNet(
+        cfg.layout(), NetworkConfig.from_dict(cfg.network.to_dict() | {"head_channels": 16})
+    )
+    with pytest.raises(ValueError, match="only frozen_blocks may change"):
+        init_weights(wider, run / "last.pt")
+
+    config = json.loads((run / "config.json").read_text()) | {"init_from": str(run / "last.pt")}
+    (tmp_path / "stage2.json").write_text(json.dumps(config))
+    from monopair.cli import main
+
+    args = ["train", "--config", str(tmp_path / "stage2.json"), "--data", str(run.parent / "data")]
+    assert main([*args, "--out", str(tmp_path / "run2"), "--epochs", "1"]) == 0
+    second = torch.load(tmp_path / "run2" / "last.pt", map_location="cpu", weights_only=False)
+    assert second["data"]["init_from"] == str(run / "last.pt")
+    assert second["epoch"] == 0  # a fresh schedule, not a resume
+
+
 def test_exported_model_carries_layout_and_runs(smoke_run):
     _, model_path = smoke_run
     model = OnnxModel(model_path)
