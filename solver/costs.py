@@ -89,30 +89,33 @@ def location_residuals(s: ArrayLike, s_observed: ArrayLike) -> tuple[FloatArray,
 def cauchy_edges(
     r: FloatArray, J: FloatArray | None, c2: FloatArray
 ) -> tuple[FloatArray, FloatArray | None]:
-    """Per-edge Cauchy loss folded into the residuals: each edge's 3 residuals r_e become
-    g(s) r_e with s = |r_e|^2 and g = sqrt(rho(s) / s), rho(s) = c^2 log(1 + s / c^2), so the
-    squared norm is exactly rho(s); the Jacobian is the exact (g I + 2 g'(s) r_e r_e^T) J_e.
-    One stacked cost can then be robust per pair (Ceres' LossFunction acts per block)."""
+    """Per-edge Cauchy loss folded into the residuals, so one stacked cost can be robust per
+    pair (Ceres' LossFunction acts per residual block).
+
+    Each edge's 3 residuals r_e become g r_e with s = |r_e|^2, rho(s) = c^2 log(1 + s / c^2)
+    and g = sqrt(rho(s) / s): the squared norm is exactly rho(s). The Jacobian is Ceres'
+    corrector form (Triggs et al., Bundle Adjustment: A Modern Synthesis, sec. 4.3)
+    sqrt(rho') (I - alpha r^ r^T) J_e with alpha = 1 - sqrt(rho') / g and r^ = r_e / |r_e|:
+    the gradient J'^T r' = rho' J_e^T r_e is exact and the curvature is rho' J_e^T J_e across
+    r_e, as with Ceres' own loss. (The derivative of g r_e would overstate that curvature by
+    rho / (s rho'), about 2x at two sigmas, and shorten every Levenberg-Marquardt step.)
+    """
     M = c2.shape[0]
     re = r.reshape(M, 3)
     s = np.einsum("ij,ij->i", re, re)
     x = s / c2
     small = x < 1e-8
     safe = np.where(small, 1.0, x)
-    rho_over_s = np.where(small, 1.0 - 0.5 * x, np.log1p(safe) / safe)  # rho(s) / s
-    g = np.sqrt(rho_over_s)
-    # g' = (rho'(s) s - rho(s)) / (2 g s^2), rho' = 1 / (1 + x); series -1 / (4 c^2) near 0
-    dg = np.where(
-        small,
-        -0.25 / c2,
-        (1.0 / (1.0 + safe) - rho_over_s) / (2.0 * g * np.where(small, 1.0, s)),
-    )
+    g = np.sqrt(np.where(small, 1.0 - 0.5 * x, np.log1p(safe) / safe))  # sqrt(rho(s) / s)
     out = (g[:, None] * re).reshape(-1)
     if J is None:
         return out, None
+    sqrt_rho1 = 1.0 / np.sqrt(1.0 + x)
+    # sqrt(rho') alpha / s; alpha -> x / 4 as x -> 0
+    beta = sqrt_rho1 * np.where(small, 0.25 / c2, (1.0 - sqrt_rho1 / g) / np.where(small, 1.0, s))
     Je = J.reshape(M, 3, -1)
     rJ = np.einsum("ia,iak->ik", re, Je)
-    Jt = g[:, None, None] * Je + 2.0 * dg[:, None, None] * re[:, :, None] * rJ[:, None, :]
+    Jt = sqrt_rho1[:, None, None] * Je - beta[:, None, None] * re[:, :, None] * rJ[:, None, :]
     return out, Jt.reshape(3 * M, -1)
 
 

@@ -440,8 +440,9 @@ def test_an_absurd_jump_is_refused():
     assert out is det
 
 
-def test_cauchy_folding_matches_the_loss_and_its_jacobian():
-    """The per-edge Cauchy residuals square to rho(s) and their Jacobian is exact."""
+def test_cauchy_folding_matches_the_loss_and_its_gradient():
+    """The per-edge Cauchy residuals square to rho(s); their Jacobian (Ceres' corrector form)
+    gives the exact gradient of the robust cost and rho' J^T J across each edge's residual."""
     _, det, pairs = _scene(21, n=6)
     graph = build_graph(det, pairs, P2)
     robust = PairDistanceCost(
@@ -451,21 +452,28 @@ def test_cauchy_folding_matches_the_loss_and_its_jacobian():
         P2, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [graph.n_vertices]
     )
     x = graph.observed + np.random.default_rng(0).normal(0, [3.0, 3.0, 2.0], graph.observed.shape)
-    r_plain, _ = plain.weighted(x, False)
+    r_plain, J_plain = plain.weighted(x, True)
     r_rob, J = robust.weighted(x, True)
     s = (r_plain.reshape(-1, 3) ** 2).sum(axis=1)
     c2 = 4.0 * graph.sigma_k.sum(axis=1)
     np.testing.assert_allclose((r_rob.reshape(-1, 3) ** 2).sum(axis=1), c2 * np.log1p(s / c2))
+    assert np.any(s / c2 > 1.0)  # some edges are well inside the robust regime
+
+    def cost(flat):
+        return 0.5 * np.sum(robust.weighted(flat.reshape(-1, 3), False)[0] ** 2)
+
     eps, flat = 1e-6, x.reshape(-1)
-    numeric = np.stack(
-        [
-            (robust.weighted((flat + eps * e).reshape(-1, 3), False)[0]
-             - robust.weighted((flat - eps * e).reshape(-1, 3), False)[0]) / (2 * eps)
-            for e in np.eye(flat.size)
-        ],
-        axis=1,
-    )  # fmt: skip
-    np.testing.assert_allclose(J, numeric, atol=1e-6, rtol=1e-5)
+    numeric = np.array(
+        [(cost(flat + eps * e) - cost(flat - eps * e)) / (2 * eps) for e in np.eye(flat.size)]
+    )
+    np.testing.assert_allclose(J.T @ r_rob, numeric, rtol=1e-5, atol=1e-6)
+    # across an edge's residual the curvature is rho'(s) times the plain one
+    e = int(np.argmax(s / c2))
+    rows = slice(3 * e, 3 * e + 3)
+    r_e = r_plain[rows]
+    across = np.cross(r_e, [0.0, 0.0, 1.0])
+    rho1 = 1.0 / (1.0 + s[e] / c2[e])
+    np.testing.assert_allclose(across @ J[rows], np.sqrt(rho1) * (across @ J_plain[rows]))
 
 
 def test_one_corrupted_pair_leaves_the_other_objects_in_place():
