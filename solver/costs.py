@@ -22,7 +22,6 @@ from models.geometry import backproject
 from .uncertainty import backproject_jacobian_entries
 
 FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 
 def pair_residuals(
