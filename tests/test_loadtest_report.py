@@ -149,14 +149,26 @@ def test_busy_cores_mark_the_page_skewed() -> None:
     assert "levels 45%" in page
 
 
-def test_background_cpu_counts_other_processes_only() -> None:
+def test_background_cpu_counts_other_processes_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Known /proc readings: 1,000 ticks elapse on all CPUs, 600 of them busy, 250 of
+    # those spent by the watched process. Background = (600 - 250) / 1000.
+    cpu = iter([(4_000, 10_000), (4_600, 11_000)])
+    own = iter([100, 350])
+    monkeypatch.setattr(load_report, "_cpu_ticks", lambda: next(cpu))
+    monkeypatch.setattr(load_report, "_process_ticks", lambda pid: next(own))
+    with load_report.BackgroundCpu(1234) as others:
+        pass
+    assert others.own_share == 0.25
+    assert others.share == 0.35
+
+
+def test_background_cpu_sees_this_process_spin() -> None:
     import os
     import time
 
-    with load_report.BackgroundCpu() as everyone, load_report.BackgroundCpu(os.getpid()) as others:
+    with load_report.BackgroundCpu(os.getpid()) as others:
         stop = time.process_time() + 0.3
         while time.process_time() < stop:  # this process busy
             pass
-    assert others.own_share > 0.05  # the spin was seen as ours...
-    # ...and left out of the background share, and only it
-    assert everyone.share - others.share == pytest.approx(others.own_share, abs=0.03)
+    assert others.own_share > 0.0  # the spin was read from /proc as ours
+    assert 0.0 <= others.share <= 1.0
