@@ -51,6 +51,7 @@ class Frame:
     objects: Objects3D  # bboxes in input pixels
     dontcare: NDArray  # (K, 4) input pixels
     P: NDArray  # input image's projection matrix
+    with_3d: bool = True  # False: 2D labels only (pseudo labels), 3D and pair targets masked
 
 
 @dataclass(frozen=True)
@@ -81,8 +82,10 @@ def load_frames(
     layout: Layout,
     limit: int | None = None,
     progress: bool = True,
+    with_3d: bool = True,
 ) -> list[Frame]:
-    """Read, letterbox and cache a split's frames (images must exist under image_2)."""
+    """Read, letterbox and cache a split's frames (images must exist under image_2);
+    ``with_3d=False`` trains only the 2D branches on them."""
     ds = KittiDataset(Path(root))
     frames = ds.frames(split)[:limit] if limit else ds.frames(split)
     size = (layout.input_width, layout.input_height)
@@ -96,6 +99,7 @@ def load_frames(
                 objects=replace(objects, bbox=geometry.apply_affine_boxes(A, objects.bbox)),
                 dontcare=geometry.apply_affine_boxes(A, dontcare),
                 P=geometry.transform_projection(A, ds.calib(frame).camera.P),
+                with_3d=with_3d,
             )
         )
     return out
@@ -162,7 +166,7 @@ def make_sample(
     frames from ``load_real_frames`` for ``Augment.real_blend``)."""
     image, objects, dontcare, P = frame.image, frame.objects, frame.dontcare, frame.P
     W, H = layout.input_width, layout.input_height
-    with_3d = True
+    with_3d = frame.with_3d
     if augment is not None:
         if real is not None and len(real) and rng.random() < augment.real_blend:
             image = real_blend(image, objects.bbox, real, rng)

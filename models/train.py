@@ -47,6 +47,10 @@ class TrainConfig:
     pair_sigma_channels: int = 3  # 3: sigma^k per axis of k^v; 1: the paper's scalar
     # checkpoint whose weights start this run (a second stage); optimizer and schedule restart
     init_from: str | None = None
+    # KITTI-layout root of pseudo-labelled real frames (``monopair pseudo-label``): added to
+    # the training frames ``pseudo_repeat`` times each, with 2D targets only (self-training)
+    pseudo_labels: str | None = None
+    pseudo_repeat: int = 1
 
     @classmethod
     def from_file(cls, path: str | Path) -> TrainConfig:
@@ -159,6 +163,11 @@ def init_weights(net: MonoPairNet, checkpoint: str | Path) -> None:
     net.load_state_dict(state["model"])
 
 
+def _manifest(root: Path) -> dict:
+    path = root / "pseudo_labels.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 def train(
     cfg: TrainConfig, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True
 ) -> Path:
@@ -180,6 +189,15 @@ def train(
         # fx of the training camera in input pixels: the reference for focal correction
         "training_focal": float(np.mean([f.P[0, 0] for f in frames])),
     }
+    if cfg.pseudo_labels:
+        pseudo = load_frames(cfg.pseudo_labels, "train", layout, None, progress, with_3d=False)
+        frames += pseudo * cfg.pseudo_repeat
+        data_info["pseudo_labels"] = {
+            "root": cfg.pseudo_labels,
+            "frames": len(pseudo),
+            "repeat": cfg.pseudo_repeat,
+            "manifest": _manifest(Path(cfg.pseudo_labels)),
+        }
     real = load_real_frames(cfg.real_frames, layout, progress) if cfg.real_frames else None
     if real is not None:
         data_info["real_frames"] = {"folder": cfg.real_frames, "frames": len(real)}

@@ -134,6 +134,22 @@ def _adapt_bn(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("models.adapt:run"))
 
 
+def _pseudo_label(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "pseudo-label",
+        help="unlabelled real frames -> a KITTI-layout set of the model's confident "
+        "detections, for self-training (TrainConfig.pseudo_labels)",
+    )
+    p.add_argument("images", help="folder of unlabelled real frames (searched recursively)")
+    p.add_argument("--calib", required=True, help="KITTI calib file of the frames")
+    p.add_argument("--out", required=True, help="output root (training/, ImageSets/train.txt)")
+    p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
+    p.add_argument("--keep", type=float, default=0.25, help="score of a pseudo label")
+    p.add_argument("--ignore", type=float, default=0.1, help="DontCare from here up to --keep")
+    p.add_argument("--nms-iou", type=float, default=0.5, help="class-wise 2D NMS IoU")
+    p.set_defaults(handler=_lazy("monopair.pseudo_label:main"))
+
+
 def _calibrate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "calibrate",
@@ -249,6 +265,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _train,
     _export,
     _adapt_bn,
+    _pseudo_label,
     _calibrate,
     _eval,
     _detect,

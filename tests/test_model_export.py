@@ -92,7 +92,12 @@ def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path
     with pytest.raises(ValueError, match="only frozen_blocks may change"):
         init_weights(wider, run / "last.pt")
 
-    config = json.loads((run / "config.json").read_text()) | {"init_from": str(run / "last.pt")}
+    config = json.loads((run / "config.json").read_text()) | {
+        "init_from": str(run / "last.pt"),
+        # the smoke data's own train frames stand in for pseudo-labelled real ones
+        "pseudo_labels": str(run.parent / "data"),
+        "pseudo_repeat": 2,
+    }
     (tmp_path / "stage2.json").write_text(json.dumps(config))
     from monopair.cli import main
 
@@ -101,6 +106,10 @@ def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path
     second = torch.load(tmp_path / "run2" / "last.pt", map_location="cpu", weights_only=False)
     assert second["data"]["init_from"] == str(run / "last.pt")
     assert second["epoch"] == 0  # a fresh schedule, not a resume
+    pseudo = second["data"]["pseudo_labels"]
+    assert pseudo["repeat"] == 2 and pseudo["frames"] == second["data"]["frames"]
+    rows = (tmp_path / "run2" / "log.csv").read_text().splitlines()[1:]
+    assert len(rows) == 3 * second["data"]["frames"] // config["batch_size"]  # 1 + 2 copies
 
 
 def test_exported_model_carries_layout_and_runs(smoke_run):
