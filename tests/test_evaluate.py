@@ -455,6 +455,18 @@ def test_overlap_must_exceed_the_threshold_strictly():
     assert evaluate_kitti(gt, pred, classes=["Car"])["Car"]["strict"]["bbox"]["AP40"][0] == 100.0
 
 
+def test_bev_and_3d_overlaps_exactly_at_the_threshold_are_not_matches():
+    # A car with twice the ground truth's length on the same centre: BEV and 3D IoU are
+    # exactly 0.5 (dyadic numbers, no rounding), the loose Car threshold, so no match; a
+    # hair shorter and it matches. 50 frames so the curve has its 41 points.
+    gt = {f"{k}": [obj(loc=(0.0, 1.5, 20.0), dims=(1.5, 2.0, 4.0))] for k in range(50)}
+    for length, found in ((8.0, False), (7.99, True)):
+        pred = {f: [det(0.5, loc=(0.0, 1.5, 20.0), dims=(1.5, 2.0, length))] for f in gt}
+        loose = evaluate_kitti(gt, pred, classes=["Car"])["Car"]["loose"]
+        for metric in ("bev", "3d"):
+            assert loose[metric]["AP40"][0] == (100.0 if found else 0.0), (length, metric)
+
+
 def test_difficulty_filters_on_height_occlusion_truncation():
     boxes = {"h40": (100, 150, 200, 190), "h39": (100, 150, 200, 189.99)}
     cases = [

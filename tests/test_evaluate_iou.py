@@ -9,14 +9,18 @@ from kitti import iou
 
 
 def _signed_area(poly):
-    return 0.5 * sum(
-        poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
-        for i in range(len(poly))
+    """Shoelace area; exact when the coordinates are Fractions."""
+    return (
+        sum(
+            poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
+            for i in range(len(poly))
+        )
+        / 2
     )
 
 
 def _ccw(poly):
-    poly = [tuple(map(float, p)) for p in poly]
+    poly = [tuple(p) for p in poly]
     return poly if _signed_area(poly) >= 0 else poly[::-1]
 
 
@@ -162,3 +166,25 @@ def test_extent_prefilter_never_drops_an_overlapping_pair():
     near = iou.bev_extent_overlap(*_boxes(a), *_boxes(b))
     value = iou.bev_iou(*_boxes(a), *_boxes(b))
     assert np.all(near[value > 0]) and np.count_nonzero(~near) > n // 4
+
+
+def test_rotated_iou_is_exact_to_1e12_on_label_precision_boxes():
+    # Boxes as label files write them (2 decimals), jittered as predictions are: our overlap
+    # equals exact rational clipping of the same float corners to 1e-12. (Boost.Geometry, the
+    # devkit's, is off by up to ~4e-7 on such pairs: docs/evaluation.md.)
+    from fractions import Fraction
+
+    rng = np.random.default_rng(3)
+    n = 200
+    gt = np.round(np.column_stack([rng.uniform(-15, 15, n), rng.uniform(5, 60, n),
+                                   rng.uniform(0.5, 4.5, n), rng.uniform(0.4, 2, n),
+                                   rng.uniform(-3.14, 3.14, n)]), 2)  # fmt: skip
+    pred = np.round(gt + rng.normal(0, 1, (n, 5)) * [0.3, 0.6, 0.2, 0.1, 0.1], 2)
+    got = iou.bev_iou(*_boxes(pred), *_boxes(gt))
+    for k in range(n):
+        corners = [iou.bev_corners(*(v[k : k + 1] for v in _boxes(p)))[0] for p in (pred, gt)]
+        exact = [[tuple(Fraction(float(c)) for c in p) for p in poly] for poly in corners]
+        inter = sutherland_hodgman_area(*exact)
+        assert inter == 0 or isinstance(inter, Fraction)  # no float crept into the reference
+        areas = [abs(_signed_area(poly)) for poly in exact]
+        assert got[k] == pytest.approx(float(inter / (sum(areas) - inter)), abs=1e-12), k
