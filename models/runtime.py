@@ -63,6 +63,12 @@ class ModelInfo:
         """Refine unless asked otherwise? The measured verdict; the paper's yes if unmeasured."""
         return bool(self.refinement.get("default", True))
 
+    @property
+    def refine_weighting(self) -> str:
+        """The solve's weighting ``monopair calibrate`` measured better (``solver.Weighting``
+        value); the paper's when unmeasured."""
+        return str(self.refinement.get("weighting", "paper"))
+
 
 def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict]:
     """The sigma scales and the refinement verdict ``monopair calibrate`` stored (defaults

@@ -1,18 +1,23 @@
 """``monopair calibrate MODEL.onnx --data ROOT``: calibrate the uncertainties and decide the
 refinement default, measured, and record both in the model's ONNX metadata.
 
-1. On train frames, detections are matched to labels (same class, 2D IoU >= 0.5) and the
+1. On calibration frames (``--train-split``; ``scripts/build_model.sh`` uses one half of
+   val, ``configs/splits/val_calib.txt``, and measures on the other: the network has fitted
+   its train frames, so scales fitted there are over-confident elsewhere), detections are matched to labels (same class, 2D IoU >= 0.5) and the
    network's errors divided by its sigmas: depth |z~ - z| / sigma_z, projected centre
    |uv~ - uv| / sigma_uv, pair distance |k~ - k| / sigma^k per axis. Each sigma's scale is the
    68.27% quantile of its ratios, so 1 scaled sigma covers 68% of the errors.
 2. With those scales, the refined objects' posterior location sigma gets its own scale the
-   same way (train frames again).
-3. On val frames: coverage at 1/2/3 sigma of every calibrated sigma, and Car AP40 with the
+   same way (calibration frames again).
+3. On val frames (held out from step 1): coverage at 1/2/3 sigma of every calibrated sigma, and Car AP40 with the
    refinement off and on. The refinement becomes the default only if it raised the sum of
    the moderate and hard BEV/3D @0.5/0.7 cells; every cell's change is recorded.
 
+Steps 2-3 run once per ``solver.Weighting`` of the solve (the paper's 1/sigma, inverse
+variance); the model records the one with the larger gain, and the refinement uses it.
+
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
-(``{"default": bool, "delta": {...}, "frames": N, ...}``), ``monopair.calibration``
+(``{"default": bool, "weighting": str, "delta": {...}, "frames": N, ...}``), ``monopair.calibration``
 (coverage report). Needs the ``onnx`` package (train extra) to rewrite the file.
 """
 
@@ -35,6 +40,7 @@ from models import geometry
 from models.decode import SigmaScale
 from models.runtime import METADATA_PREFIX
 from models.types import Calibration, Detections, PairConstraints, sigma_per_axis
+from solver import Weighting
 
 from .images import decode_image
 from .pipeline import DetectionResult, Detector, PipelineOptions, to_kitti_objects
@@ -229,6 +235,27 @@ def write_metadata(path: Path, out: Path, entries: dict[str, str]) -> None:
     onnx.save(proto, str(out))
 
 
+@dataclass
+class WeightingRun:
+    """Steps 2-3 under one weighting of the solve."""
+
+    scale: SigmaScale
+    ratios: Ratios
+    verdict: dict
+
+
+def run_weighting(
+    train: Frames, val: Frames, options: PipelineOptions, weighting: Weighting
+) -> tuple[WeightingRun, Ratios]:
+    """Scales fitted on ``train`` and the val measurement, the solve weighted by
+    ``weighting``; also returns the raw (unscaled) train ratios."""
+    detector = train.detector
+    detector.refine_options = replace(detector.refine_options, weighting=weighting)
+    scale, raw = fit_scales(train, options)
+    ratios, reports = measure_val(val, options)
+    return WeightingRun(scale, ratios, refinement_verdict(reports, len(val.frames))), raw
+
+
 def main(args: argparse.Namespace) -> int:
     """Handler of ``monopair calibrate``."""
     model = Path(args.model)
@@ -240,11 +267,16 @@ def main(args: argparse.Namespace) -> int:
     train_ids = sorted(rng.choice(train_ids, min(args.train_frames, len(train_ids)), replace=False))
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
-    scale, raw = fit_scales(train, options)
-    del train
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
-    ratios, reports = measure_val(val, options)
-    verdict = refinement_verdict(reports, len(val_ids))
+    runs, raw = {}, Ratios()
+    for weighting in Weighting:
+        runs[weighting], raw = run_weighting(train, val, options, weighting)
+    best = max(Weighting, key=lambda w: runs[w].verdict["car_gain_sum"])  # ties: the paper's
+    scale, ratios = runs[best].scale, runs[best].ratios
+    verdict = runs[best].verdict | {
+        "weighting": best.value,
+        "car_gain_sum_by_weighting": {w.value: runs[w].verdict["car_gain_sum"] for w in Weighting},
+    }
     calibration = {
         "train_frames": len(train_ids),
         "val_frames": len(val_ids),
@@ -264,6 +296,7 @@ def main(args: argparse.Namespace) -> int:
         shares = " / ".join("-" if c[k] is None else f"{c[k]:.3f}" for k in SHARES)
         print(f"  {name:18s} n={c['n']:6d}  {shares}")
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
+    print(f"weighting: {best.value} (gain by weighting {verdict['car_gain_sum_by_weighting']})")
     print(
         f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']})"
     )

@@ -19,8 +19,9 @@ from numpy.typing import NDArray
 from kitti.io import KittiObject
 from models.decode import DecodeConfig, decode
 from models.preprocess import letterbox_affine, to_network_input
-from models.runtime import DEFAULT_MODEL, OnnxModel, RuntimeOptions
+from models.runtime import DEFAULT_MODEL, ModelError, OnnxModel, RuntimeOptions
 from models.types import Calibration, Detections, PairConstraints
+from solver.problem import Weighting
 from solver.refine import RefineOptions, RefineSummary, refine
 from solver.uncertainty import location_sigma
 
@@ -53,10 +54,17 @@ class Detector:
         self,
         model_path: str | Path = DEFAULT_MODEL,
         runtime: RuntimeOptions = RuntimeOptions(),
-        refine_options: RefineOptions = RefineOptions(),
+        refine_options: RefineOptions | None = None,
     ) -> None:
+        """``refine_options=None``: the solver's defaults with the model's measured weighting."""
         self.model = OnnxModel(model_path, runtime)
         self.layout = self.model.layout
+        if refine_options is None:
+            try:
+                weighting = Weighting(self.model.info.refine_weighting)
+            except ValueError as exc:
+                raise ModelError(f"{model_path}: bad refinement metadata: {exc}") from exc
+            refine_options = RefineOptions(weighting=weighting)
         self.refine_options = refine_options
 
     @property

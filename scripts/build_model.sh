@@ -11,7 +11,11 @@ py=.venv/bin/python
 real_args=()
 if [ -n "$real" ]; then real_args=(--real "$real"); fi
 .venv/bin/monopair export "$ckpt" "$fp32"
-.venv/bin/monopair calibrate "$fp32" --data "$data" --train-frames 400 --json docs/calibration.json
+# Sigma scales are fitted on one half of val and measured on the other (configs/splits):
+# train frames were fitted by the network, and scales fitted there are over-confident on
+# unseen frames (sigma_z: 76% raw coverage on train, 53% on val after a train-fitted scale).
+.venv/bin/monopair calibrate "$fp32" --data "$data" --train-split configs/splits/val_calib.txt \
+    --val-split configs/splits/val_eval.txt --train-frames 400 --json docs/calibration.json
 $py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8"
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
     --json docs/accuracy.json | tee runs/accuracy_fp32.md

@@ -138,6 +138,7 @@ class PairDistanceCost(pyceres.CostFunction):
         sigma: ArrayLike,
         vertices_per_block: Sequence[int],
         robust_scale: float | None = None,
+        weight_power: int = 1,
     ) -> None:
         super().__init__()
         self.P = np.asarray(P, dtype=np.float64)
@@ -148,10 +149,15 @@ class PairDistanceCost(pyceres.CostFunction):
             np.asarray(sigma, np.float64).reshape(self.edge_i.shape[0], -1),
             (self.edge_i.shape[0], 3),
         )
-        self.sqrt_weight = np.sqrt(1.0 / sigma3).reshape(-1)
+        # W = sigma^-weight_power: 1 is the paper's 1/sigma, 2 inverse variance (Weighting)
+        self.sqrt_weight = (sigma3 ** (-0.5 * weight_power)).reshape(-1)
         # Cauchy scale per edge, squared: the edge's s = |r_w|^2 when every axis is off by
-        # robust_scale sigmas (s = robust_scale^2 sum_a sigma_a with W = 1/sigma).
-        self.cauchy_c2 = None if robust_scale is None else robust_scale**2 * sigma3.sum(axis=1)
+        # robust_scale sigmas (s = robust_scale^2 sum_a sigma_a^(2 - weight_power)).
+        self.cauchy_c2 = (
+            None
+            if robust_scale is None
+            else robust_scale**2 * (sigma3 ** (2 - weight_power)).sum(axis=1)
+        )
         self.n_vertices = int(sum(vertices_per_block))
         self._cols = np.cumsum([0, *(3 * n for n in vertices_per_block)])
         # flat positions of the (2M, 3, 3) blocks dr_e/ds_i, dr_e/ds_j in the dense (3M, 3V)
@@ -200,9 +206,10 @@ class PairDistanceCost(pyceres.CostFunction):
 
 
 def location_prior(
-    observed: ArrayLike, sigma_uv: ArrayLike, sigma_z: ArrayLike
+    observed: ArrayLike, sigma_uv: ArrayLike, sigma_z: ArrayLike, weight_power: int = 1
 ) -> pyceres.CostFunction:
-    """Vertex residuals (s - s~) / sqrt(sigma), 3 per vertex, on one stacked (3V,) block.
+    """Vertex residuals (s - s~) / sqrt(sigma), 3 per vertex, on one stacked (3V,) block
+    (``weight_power=2``: (s - s~) / sigma, inverse-variance weights).
 
     The paper's object location error (u~ - u, v~ - v, z~ - z) with W = 1/sigma^uv on u and v
     and 1/sigma^z on z (the sign is flipped, which changes neither cost nor optimum). It is
@@ -214,4 +221,4 @@ def location_prior(
     uv = np.asarray(sigma_uv, np.float64).reshape(-1)
     z = np.asarray(sigma_z, np.float64).reshape(-1)
     sigma = np.stack([uv, uv, z], axis=1).reshape(-1)
-    return pyceres.factors.NormalPrior(mean, np.diag(sigma))
+    return pyceres.factors.NormalPrior(mean, np.diag(sigma**weight_power))

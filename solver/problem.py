@@ -25,6 +25,19 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
+class Weighting(StrEnum):
+    """W of the objective e^T W e."""
+
+    # the paper's W = diag(1/sigma) (section 3.6): mixes units (px, m), favours large sigmas
+    PAPER = "paper"
+    # W = diag(1/sigma^2): the Gaussian maximum-likelihood (Mahalanobis) weighting
+    INVERSE_VARIANCE = "inverse_variance"
+
+    @property
+    def power(self) -> int:
+        return 1 if self is Weighting.PAPER else 2
+
+
 class Formulation(StrEnum):
     """How residuals and parameters are split into Ceres blocks."""
 
@@ -198,10 +211,11 @@ def build_problem(
     formulation: Formulation = Formulation.VECTORISED,
     min_depth: float = 0.1,
     robust_scale: float | None = None,
+    weighting: Weighting = Weighting.PAPER,
 ) -> GraphProblem:
     """The Ceres problem of ``graph``, started at the observations, with z >= ``min_depth``;
     with ``robust_scale`` each pair's residuals get a Cauchy loss that starts to discount a
-    pair once it is off by about that many sigmas on every axis.
+    pair once it is off by about that many sigmas on every axis. ``weighting`` picks W.
 
     An observed depth below ``min_depth`` starts at the bound (the prior still pulls
     towards the observation).
@@ -209,28 +223,29 @@ def build_problem(
     start = graph.observed.copy()
     start[:, 2] = np.maximum(start[:, 2], min_depth)
     formulation = Formulation(formulation)
+    power = Weighting(weighting).power
     terms: list[tuple[pyceres.CostFunction, list[int]]] = []
     if formulation is Formulation.VECTORISED:
         blocks = [start.reshape(-1).copy()]
         n = graph.n_vertices
-        terms.append((location_prior(graph.observed, graph.sigma_uv, graph.sigma_z), [0]))
+        prior = location_prior(graph.observed, graph.sigma_uv, graph.sigma_z, power)
+        terms.append((prior, [0]))
         if graph.n_edges:
             cost = PairDistanceCost(
                 graph.P, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n],
-                robust_scale,
+                robust_scale, power,
             )  # fmt: skip
             terms.append((cost, [0]))
     else:
         blocks = [row.copy() for row in start]
         for k in range(graph.n_vertices):
-            terms.append(
-                (location_prior(graph.observed[k], graph.sigma_uv[k], graph.sigma_z[k]), [k])
-            )
+            prior = location_prior(graph.observed[k], graph.sigma_uv[k], graph.sigma_z[k], power)
+            terms.append((prior, [k]))
         for e in range(graph.n_edges):
             a, b = int(graph.edge_i[e]), int(graph.edge_j[e])
             cost = PairDistanceCost(
                 graph.P, [0], [1], graph.distance[e], graph.sigma_k[e : e + 1], [1, 1],
-                robust_scale,
+                robust_scale, power,
             )  # fmt: skip
             terms.append((cost, [a, b]))
     problem = pyceres.Problem()

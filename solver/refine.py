@@ -15,6 +15,7 @@ from .problem import (
     Formulation,
     PairGraph,
     SolveResult,
+    Weighting,
     build_graph,
     build_problem,
     posterior_covariance,
@@ -49,6 +50,9 @@ class RefineOptions:
     # discounting it beyond about that many sigmas per axis.
     gate_chi2: float | None = 14.16
     robust_scale: float | None = 2.0
+    # W of e^T W e: the paper's 1/sigma, or inverse variance (``Weighting``; a model records
+    # the one ``monopair calibrate`` measured better)
+    weighting: Weighting = Weighting.PAPER
 
     def __post_init__(self) -> None:
         if not self.min_depth > 0:
@@ -89,7 +93,7 @@ def refine(
 
     Minimises e^T W e (paper section 3.6) over the vertices (u_i, v_i, z_i) of the objects
     joined by valid pairs; W = diag(1/sigma), i.e. every residual is scaled by sqrt(1/sigma)
-    as the paper prescribes. Refined objects get new center_uv, depth, location, rotation_y
+    as the paper prescribes (``options.weighting``: or 1/sigma^2). Refined objects get new center_uv, depth, location, rotation_y
     (from the kept alpha and the new viewing ray), refined=True and sigma_location from the
     Laplace posterior (J^T diag(1/sigma^2) J)^-1 of the raw residuals: the statistically
     consistent covariance, deliberately not the paper's 1/sigma weighting. Unpaired objects
@@ -117,7 +121,9 @@ def refine(
         message = f"non-finite or non-positive inputs for detections {bad.tolist()}"
         return detections, _summary(graph, start, message)
 
-    problem = build_problem(graph, options.formulation, options.min_depth, options.robust_scale)
+    problem = build_problem(
+        graph, options.formulation, options.min_depth, options.robust_scale, options.weighting
+    )
     ceres_options = solver_options(
         options.max_iterations,
         options.function_tolerance,

@@ -11,6 +11,7 @@ from test_targets import H_IN, LAYOUT, P_IN, W_IN, outputs_from_targets, scene
 
 from kitti.io import KittiObject
 from models.decode import DecodeConfig, SigmaScale, decode
+from models.runtime import DEFAULT_MODEL
 from models.targets import encode
 from models.types import Calibration
 from monopair.calibrate import Ratios, _collect_pairs, match, refinement_verdict
@@ -97,3 +98,24 @@ def test_refinement_default_follows_the_measured_gain():
     assert better["default"] is True and better["car_gain_sum"] == pytest.approx(8.0)
     worse = refinement_verdict({"off": _report(10.0), "on": _report(9.5)}, 100)
     assert worse["default"] is False and worse["delta"]["Car"]["3d@0.7"] == [-0.5] * 3
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_the_refinement_solves_with_the_weighting_the_model_records(tmp_path):
+    pytest.importorskip("onnx")  # the train extra rewrites metadata
+    from models.runtime import METADATA_PREFIX, ModelError
+    from monopair.calibrate import write_metadata
+    from monopair.pipeline import Detector
+    from solver import Weighting
+
+    def model_with(refinement: dict):
+        out = tmp_path / "m.onnx"
+        entry = {f"{METADATA_PREFIX}refinement": json.dumps(refinement)}
+        write_metadata(DEFAULT_MODEL, out, entry)
+        return out
+
+    measured = model_with({"default": False, "weighting": "inverse_variance"})
+    assert Detector(measured).refine_options.weighting is Weighting.INVERSE_VARIANCE
+    assert Detector(model_with({"default": False})).refine_options.weighting is Weighting.PAPER
+    with pytest.raises(ModelError, match="bad refinement metadata.*'bogus'"):
+        Detector(model_with({"default": False, "weighting": "bogus"}))

@@ -18,7 +18,14 @@ from models.geometry import (
 )
 from models.pairs import match_pairs
 from models.types import Calibration, Detections, PairConstraints
-from solver import Formulation, RefineOptions, backproject_jacobian, location_sigma, refine
+from solver import (
+    Formulation,
+    RefineOptions,
+    Weighting,
+    backproject_jacobian,
+    location_sigma,
+    refine,
+)
 from solver.costs import PairDistanceCost, pair_residuals
 from solver.problem import build_graph, build_problem
 
@@ -93,15 +100,16 @@ def _scene(seed, n=8, pair_sigma=0.3, noise=True):
     return truth, det, PairConstraints(ij[:, 0], ij[:, 1], k, sigma_k)
 
 
-def _objective(det, pairs, x):
-    """e^T W e of paper section 3.6, written independently of the solver's code."""
+def _objective(det, pairs, x, power=1):
+    """e^T W e of paper section 3.6 with W = 1/sigma^power (1: the paper's), written
+    independently of the solver's code."""
     s = x.reshape(-1, 3)
     c = backproject(P2, s[:, 0], s[:, 1], s[:, 2])
     k = pair_distance(c[pairs.i], c[pairs.j])
-    e_pair = (pairs.distance - k) ** 2 / pairs.sigma[:, None]
+    e_pair = (pairs.distance - k) ** 2 / pairs.sigma[:, None] ** power
     obs = np.concatenate([det.center_uv, det.depth[:, None]], axis=1)
     sig = np.stack([det.sigma_uv, det.sigma_uv, det.sigma_depth], axis=1)
-    return float(e_pair.sum() + ((obs - s) ** 2 / sig).sum())
+    return float(e_pair.sum() + ((obs - s) ** 2 / sig**power).sum())
 
 
 def _same_bits(a, b):
@@ -218,10 +226,14 @@ def test_exact_observations_stay_put():
     np.testing.assert_allclose(out.center, truth, atol=1e-6)
 
 
-@pytest.mark.parametrize("seed", [6, 7, 8])
-def test_scipy_least_squares_reaches_the_same_optimum(seed):
+@pytest.mark.parametrize(
+    ("seed", "weighting"),
+    [(6, Weighting.PAPER), (7, Weighting.PAPER), (8, Weighting.INVERSE_VARIANCE)],
+)
+def test_scipy_least_squares_reaches_the_same_optimum(seed, weighting):
     _, det, pairs = _scene(seed, n=10)
-    out, summary = refine(det, pairs, CALIB, PLAIN)
+    out, summary = refine(det, pairs, CALIB, replace(PLAIN, weighting=weighting))
+    power = weighting.power
     paired = np.unique(np.concatenate([pairs.i, pairs.j]))
     assert paired.size == len(det)  # every car is in a pair here: x is all of them
     obs = np.concatenate([det.center_uv, det.depth[:, None]], axis=1).reshape(-1)
@@ -231,8 +243,8 @@ def test_scipy_least_squares_reaches_the_same_optimum(seed):
         c = backproject(P2, s[:, 0], s[:, 1], s[:, 2])
         k = pair_distance(c[pairs.i], c[pairs.j])
         sig = np.stack([det.sigma_uv, det.sigma_uv, det.sigma_depth], axis=1).reshape(-1)
-        e_pair = ((pairs.distance - k) / np.sqrt(pairs.sigma)[:, None]).reshape(-1)
-        return np.concatenate([e_pair, (obs - x) / np.sqrt(sig)])
+        e_pair = ((pairs.distance - k) / pairs.sigma[:, None] ** (power / 2)).reshape(-1)
+        return np.concatenate([e_pair, (obs - x) / sig ** (power / 2)])
 
     lower = np.tile([-np.inf, -np.inf, 0.1], len(det))
     ref = least_squares(
@@ -242,7 +254,8 @@ def test_scipy_least_squares_reaches_the_same_optimum(seed):
     scipy_cost = float(np.sum(ref.fun**2))
     assert summary.usable, summary.message
     assert summary.final_cost == pytest.approx(scipy_cost, rel=1e-6)
-    assert summary.final_cost == pytest.approx(_objective(det, pairs, _vertices(out)), rel=1e-9)
+    final = _objective(det, pairs, _vertices(out), power)
+    assert summary.final_cost == pytest.approx(final, rel=1e-9)
     np.testing.assert_allclose(_vertices(out), ref.x, rtol=1e-5, atol=1e-4)
 
 
@@ -474,6 +487,11 @@ def test_cauchy_folding_matches_the_loss_and_its_gradient():
     across = np.cross(r_e, [0.0, 0.0, 1.0])
     rho1 = 1.0 / (1.0 + s[e] / c2[e])
     np.testing.assert_allclose(across @ J[rows], np.sqrt(rho1) * (across @ J_plain[rows]))
+    # inverse-variance weights: the same 2-sigma-per-axis scale, s = 4 * 3 per edge
+    robust_iv = PairDistanceCost(
+        P2, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [graph.n_vertices], 2.0, 2
+    )
+    np.testing.assert_allclose(robust_iv.cauchy_c2, 12.0)
 
 
 def test_one_corrupted_pair_leaves_the_other_objects_in_place():
