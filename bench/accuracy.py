@@ -56,6 +56,40 @@ def false_positives(gt: list[KittiObject], pred: list[KittiObject], threshold: f
     return count
 
 
+SWEEP_THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
+
+
+def car_recall(gt: list[KittiObject], pred: list[KittiObject], threshold: float) -> tuple[int, int]:
+    """(labelled cars found, labelled cars): found = a Car detection scoring >= threshold at
+    2D IoU >= 0.5, whatever its 3D box."""
+    cars = [g.bbox for g in gt if g.type == "Car"]
+    boxes = [d.bbox for d in pred if d.type == "Car" and d.score >= threshold]
+    if not cars or not boxes:
+        return 0, len(cars)
+    return int((box2d_overlap_matrix(cars, boxes).max(axis=1) >= 0.5).sum()), len(cars)
+
+
+def threshold_sweep(gt: dict, pred: dict, frames: list[str]) -> list[dict]:
+    """Car recall (2D IoU 0.5) and FP per frame at each of ``SWEEP_THRESHOLDS``: where the
+    operating point of real photographs lies (a report, not a tuning step)."""
+    rows = []
+    for t in SWEEP_THRESHOLDS:
+        found = np.sum([car_recall(gt[f], pred[f], t) for f in frames], axis=0)
+        fps = [false_positives(gt[f], pred[f], t) for f in frames]
+        rows.append({"threshold": t, "car_recall": float(found[0] / max(found[1], 1)),
+                     "fp_per_frame": float(np.mean(fps))})  # fmt: skip
+    return rows
+
+
+def sweep_table(rows: list[dict]) -> str:
+    lines = ["| score threshold | Car recall (2D IoU 0.5) | FP/frame |", "|---|---|---|"]
+    lines += [
+        f"| {r['threshold']:g} | {100 * r['car_recall']:.0f}% | {r['fp_per_frame']:.2f} |"
+        for r in rows
+    ]
+    return "\n".join(lines)
+
+
 def real_report(root: Path, detector: Detector, threshold: float, default_threshold: float) -> dict:
     """The model on labelled real frames: Car AP40 (2D@0.7, BEV/3D@0.5) and FP per frame."""
     ds = KittiDataset(root)
@@ -72,6 +106,7 @@ def real_report(root: Path, detector: Detector, threshold: float, default_thresh
             "car_3d_ap40_0.5": rep["loose"]["3d"]["AP40"],
             "fp_per_frame": float(np.mean(fps)),
         }
+    out["sweep_off"] = threshold_sweep(gt, off, frames)
     return out
 
 
@@ -234,6 +269,10 @@ def main(argv: list[str] | None = None) -> int:
         real = real_report(Path(args.real), detector, args.score_threshold, default)
         print(f"\n## Rendered {args.split} beside real photographs (Car AP40 moderate)\n")
         print(real_table(report_off, report_on, real))
+        print(
+            f"\n### Real frames by score threshold (refinement off; the default is {default:g})\n"
+        )
+        print(sweep_table(real["sweep_off"]))
     if args.json:
         Path(args.json).write_text(
             json.dumps(
