@@ -252,6 +252,7 @@ def run_weighting(
     detector = train.detector
     detector.refine_options = replace(detector.refine_options, weighting=weighting)
     scale, raw = fit_scales(train, options)
+    set_scale(detector, scale)  # the posterior's location scale too, as the decoder applies it
     ratios, reports = measure_val(val, options)
     return WeightingRun(scale, ratios, refinement_verdict(reports, len(val.frames))), raw
 

@@ -119,3 +119,21 @@ def test_the_refinement_solves_with_the_weighting_the_model_records(tmp_path):
     assert Detector(model_with({"default": False})).refine_options.weighting is Weighting.PAPER
     with pytest.raises(ModelError, match="bad refinement metadata.*'bogus'"):
         Detector(model_with({"default": False, "weighting": "bogus"}))
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
+    from kitti.dataset import KittiDataset
+    from monopair.calibrate import Frames, run_weighting
+    from monopair.cli import main
+    from monopair.pipeline import Detector, PipelineOptions
+    from solver import Weighting
+
+    root = tmp_path / "d"
+    assert main(["synth", str(root), "--frames", "4", "--seed", "2", "--workers", "1"]) == 0
+    detector, ds = Detector(DEFAULT_MODEL), KittiDataset(root)
+    frames = Frames(detector, ds, ds.frames(None), "infer")
+    run, _ = run_weighting(frames, frames, PipelineOptions(score_threshold=0.1), Weighting.PAPER)
+    # the posterior's location scale (fitted last) is in force while val is measured
+    assert detector.model.info.sigma_scale == run.scale
+    assert detector.refine_options.weighting is Weighting.PAPER
