@@ -37,7 +37,7 @@ from models.geometry import (
 )
 from models.pairs import match_pairs
 from models.types import Calibration, Detections, PairConstraints
-from solver import Formulation, RefineOptions, location_sigma, refine
+from solver import Formulation, RefineOptions, Weighting, location_sigma, refine
 
 FloatArray = NDArray[np.float64]
 
@@ -246,7 +246,10 @@ def timing_scene(rng: np.random.Generator, n: int, m: int, noise: NoiseModel) ->
 
 
 def timing(
-    sizes: Sequence[tuple[int, int]], repeats: int, seed: int
+    sizes: Sequence[tuple[int, int]],
+    repeats: int,
+    seed: int,
+    weighting: Weighting = Weighting.PAPER,
 ) -> list[dict[str, float | int]]:
     """Median / p99 of the Ceres solve (wall) and of the whole ``refine`` call (wall and this
     thread's CPU time, which a busy machine inflates less), both formulations on the same
@@ -264,7 +267,8 @@ def timing(
             calib = Calibration(scene.layout.P)
             for f in formulations if k % 2 else formulations[::-1]:
                 wall, cpu = time.perf_counter(), time.thread_time()
-                _, summary = refine(scene.detections, scene.pairs, calib, RefineOptions(f))
+                options = RefineOptions(f, weighting=weighting)
+                _, summary = refine(scene.detections, scene.pairs, calib, options)
                 cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
                 if k < 3:
                     continue
@@ -352,6 +356,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="timing sizes as objects:pairs,... (default %(default)s)",
     )
     parser.add_argument("--json", type=Path, default=None, help="write all results here")
+    parser.add_argument(
+        "--weighting", type=Weighting, choices=list(Weighting), default=Weighting.PAPER,
+        help="W of the solve: paper (1/sigma) or inverse_variance (1/sigma^2)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
 
     results: dict[str, object] = {
@@ -375,7 +383,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             rng = np.random.default_rng(args.seed + 1)
             scenes = [observe(rng, layout, noise) for layout in layouts]
             row: dict[str, float | str] = {"source": source, "condition": condition}
-            row.update(accuracy(scenes, RefineOptions()))
+            row.update(accuracy(scenes, RefineOptions(weighting=args.weighting)))
             acc_rows.append(row)
     results["accuracy"] = acc_rows
     print("## Accuracy: mean 3D centre error of paired cars\n")
@@ -383,7 +391,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if not args.no_timing:
         sizes = [tuple(int(v) for v in size.split(":")) for size in args.sizes.split(",")]
-        rows = timing([(n, m) for n, m in sizes], args.repeats, args.seed)
+        rows = timing([(n, m) for n, m in sizes], args.repeats, args.seed, args.weighting)
         results["timing"] = rows
         print("## Timing per frame, single thread\n")
         print(_timing_table(rows))
