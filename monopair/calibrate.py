@@ -5,21 +5,23 @@ refinement default, measured, and record both in the model's ONNX metadata.
    val, ``configs/splits/val_calib.txt``, and measures on the other: the network has fitted
    its train frames, so scales fitted there are over-confident elsewhere), detections are
    matched to labels (same class, 2D IoU >= 0.5) and the network's errors divided by its
-   sigmas: depth |z~ - z| / sigma_z, projected centre
-   |uv~ - uv| / sigma_uv, pair distance |k~ - k| / sigma^k per axis. Each sigma's scale is the
-   68.27% quantile of its ratios, so 1 scaled sigma covers 68% of the errors.
+   sigmas: depth |z~ - z| / sigma_z, projected centre |uv~ - uv| / sigma_uv, pair distance
+   |k~ - k| / sigma^k per axis. Each sigma's scale is the 68.27% quantile of its ratios, so
+   1 scaled sigma covers 68% of the errors.
 2. With those scales, the refined objects' posterior location sigma gets its own scale the
    same way (calibration frames again).
 3. On val frames (held out from step 1): coverage at 1/2/3 sigma of every calibrated sigma,
-   and Car AP40 with the refinement off and on. The refinement becomes the default only if it raised the sum of
-   the moderate and hard BEV/3D @0.5/0.7 cells; every cell's change is recorded.
+   and Car AP40 with the refinement off and on. The refinement becomes the default only if
+   it raised the sum of the moderate and hard BEV/3D @0.5/0.7 cells; every cell's change is
+   recorded.
 
 Steps 2-3 run once per ``solver.Weighting`` of the solve (the paper's 1/sigma, inverse
 variance); the model records the one with the larger gain, and the refinement uses it.
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
 (``{"default": bool, "weighting": str, "delta": {...}, "frames": N, ...}``),
-``monopair.calibration`` (coverage report). Needs the ``onnx`` package (train extra) to rewrite the file.
+``monopair.calibration`` (coverage report). Needs the ``onnx`` package (train extra) to
+rewrite the file.
 """
 
 from __future__ import annotations
