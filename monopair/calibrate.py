@@ -168,7 +168,8 @@ class Frames:
 
 
 def fit_scales(train: Frames, options: PipelineOptions) -> tuple[SigmaScale, Ratios]:
-    """Steps 1-2: the sigma scales from train frames."""
+    """Step 1: the network sigmas' scales from calibration frames (location scale 1), and the
+    raw ratios they come from."""
     detector, classes = train.detector, train.detector.classes
     set_scale(detector, SigmaScale())
     raw = Ratios()
@@ -180,31 +181,37 @@ def fit_scales(train: Frames, options: PipelineOptions) -> tuple[SigmaScale, Rat
         offset_3d=float(_quantile(raw.offset_3d)),
         pair=tuple(float(v) for v in pair),  # type: ignore[arg-type]
     )
-    set_scale(detector, scale)
+    return scale, raw
+
+
+def fit_location_scale(train: Frames, options: PipelineOptions, scale: SigmaScale) -> SigmaScale:
+    """Step 2: ``scale`` plus the refined objects' posterior location scale, under the
+    detector's current refine options."""
+    set_scale(train.detector, replace(scale, location=1.0))
     posterior = Ratios()
     for frame, result, calib in train.results(replace(options, refine=True)):
-        collect(result, train.ds.label(frame), calib, classes, posterior)
+        collect(result, train.ds.label(frame), calib, train.detector.classes, posterior)
     location = float(_quantile(np.asarray(posterior.location).reshape(-1)))
-    return replace(scale, location=location if posterior.location else 1.0), raw
+    return replace(scale, location=location if posterior.location else 1.0)
 
 
 def set_scale(detector: Detector, scale: SigmaScale) -> None:
     detector.model.info.sigma_scale = scale
 
 
-def measure_val(val: Frames, options: PipelineOptions) -> tuple[Ratios, dict]:
-    """Step 3: coverage with the scales applied, and AP with the refinement off and on."""
+def evaluate_val(
+    val: Frames, options: PipelineOptions, refine: bool, ratios: Ratios | None = None
+) -> dict:
+    """Step 3: the KITTI report of val with the refinement ``refine``; with ``ratios``, the
+    coverage samples too (scales as the detector has them)."""
     ds, classes = val.ds, val.detector.classes
-    ratios = Ratios()
-    preds: dict[str, dict[str, list[KittiObject]]] = {"off": {}, "on": {}}
-    for frame, result, calib in val.results(replace(options, refine=True)):
-        collect(result, ds.label(frame), calib, classes, ratios)
-        preds["on"][frame] = to_kitti_objects(result.detections, classes)
-    for frame, result, _ in val.results(replace(options, refine=False)):
-        preds["off"][frame] = to_kitti_objects(result.detections, classes)
+    preds: dict[str, list[KittiObject]] = {}
+    for frame, result, calib in val.results(replace(options, refine=refine)):
+        if ratios is not None:
+            collect(result, ds.label(frame), calib, classes, ratios)
+        preds[frame] = to_kitti_objects(result.detections, classes)
     gt = {f: ds.label(f) for f in val.frames}
-    reports = {k: evaluate_kitti(gt, v, val.frames) for k, v in preds.items()}
-    return ratios, reports
+    return evaluate_kitti(gt, preds, val.frames)
 
 
 def refinement_verdict(reports: dict, frames: int) -> dict:
@@ -248,16 +255,23 @@ class WeightingRun:
 
 
 def run_weighting(
-    train: Frames, val: Frames, options: PipelineOptions, weighting: Weighting
-) -> tuple[WeightingRun, Ratios]:
-    """Scales fitted on ``train`` and the val measurement, the solve weighted by
-    ``weighting``; also returns the raw (unscaled) train ratios."""
+    train: Frames,
+    val: Frames,
+    options: PipelineOptions,
+    weighting: Weighting,
+    scale: SigmaScale,
+    report_off: dict,
+) -> WeightingRun:
+    """Steps 2-3 with the solve weighted by ``weighting``: the location scale on top of
+    step 1's ``scale``, then coverage and the refinement's AP change against ``report_off``."""
     detector = train.detector
     detector.refine_options = replace(detector.refine_options, weighting=weighting)
-    scale, raw = fit_scales(train, options)
+    scale = fit_location_scale(train, options, scale)
     set_scale(detector, scale)  # the posterior's location scale too, as the decoder applies it
-    ratios, reports = measure_val(val, options)
-    return WeightingRun(scale, ratios, refinement_verdict(reports, len(val.frames))), raw
+    ratios = Ratios()
+    report_on = evaluate_val(val, options, refine=True, ratios=ratios)
+    verdict = refinement_verdict({"off": report_off, "on": report_on}, len(val.frames))
+    return WeightingRun(scale, ratios, verdict)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -272,9 +286,11 @@ def main(args: argparse.Namespace) -> int:
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
-    runs, raw = {}, Ratios()
-    for weighting in Weighting:
-        runs[weighting], raw = run_weighting(train, val, options, weighting)
+    # step 1 and the refinement-off report do not depend on the weighting: once
+    base, raw = fit_scales(train, options)
+    set_scale(detector, base)
+    report_off = evaluate_val(val, options, refine=False)
+    runs = {w: run_weighting(train, val, options, w, base, report_off) for w in Weighting}
     best = max(Weighting, key=lambda w: runs[w].verdict["car_gain_sum"])  # ties: the paper's
     scale, ratios = runs[best].scale, runs[best].ratios
     verdict = runs[best].verdict | {

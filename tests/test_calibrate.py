@@ -124,7 +124,7 @@ def test_the_refinement_solves_with_the_weighting_the_model_records(tmp_path):
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
 def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
     from kitti.dataset import KittiDataset
-    from monopair.calibrate import Frames, run_weighting
+    from monopair.calibrate import Frames, evaluate_val, fit_scales, run_weighting, set_scale
     from monopair.cli import main
     from monopair.pipeline import Detector, PipelineOptions
     from solver import Weighting
@@ -133,7 +133,11 @@ def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
     assert main(["synth", str(root), "--frames", "4", "--seed", "2", "--workers", "1"]) == 0
     detector, ds = Detector(DEFAULT_MODEL), KittiDataset(root)
     frames = Frames(detector, ds, ds.frames(None), "infer")
-    run, _ = run_weighting(frames, frames, PipelineOptions(score_threshold=0.1), Weighting.PAPER)
+    options = PipelineOptions(score_threshold=0.1)
+    base, _ = fit_scales(frames, options)
+    set_scale(detector, base)
+    off = evaluate_val(frames, options, refine=False)
+    run = run_weighting(frames, frames, options, Weighting.PAPER, base, off)
     # the posterior's location scale (fitted last) is in force while val is measured
     assert detector.model.info.sigma_scale == run.scale
     assert detector.refine_options.weighting is Weighting.PAPER
