@@ -105,13 +105,22 @@ def load_frames(
     return out
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # image files of a folder (any case)
+
+
+def image_files(folder: str | Path) -> list[Path]:
+    """The .png/.jpg/.jpeg files under ``folder`` (recursively), sorted; none is an error."""
+    paths = sorted(p for p in Path(folder).rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise FileNotFoundError(f"{folder}: no .png/.jpg/.jpeg images")
+    return paths
+
+
 def load_real_frames(
     folder: str | Path, layout: Layout, progress: bool = True
 ) -> NDArray[np.uint8]:
     """Every image under ``folder`` (recursively), letterboxed to the input size: (N, H, W, 3) RGB."""
-    paths = sorted(p for p in Path(folder).rglob("*") if p.suffix.lower() in (".png", ".jpg"))
-    if not paths:
-        raise FileNotFoundError(f"{folder}: no .png/.jpg images for real_frames")
+    paths = image_files(folder)
     size = (layout.input_width, layout.input_height)
     bar = tqdm(paths, desc="load real frames", unit="frame", disable=not progress)
     return np.stack([read_letterboxed(path, size)[0] for path in bar])

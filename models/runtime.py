@@ -69,6 +69,12 @@ class ModelInfo:
         value); the paper's when unmeasured."""
         return str(self.refinement.get("weighting", "paper"))
 
+    @property
+    def refine_pair_sigma_factor(self) -> float:
+        """The factor on sigma^k in the solve that ``monopair calibrate`` measured best
+        (``RefineOptions.pair_sigma_factor``); 1 (the paper's) when unmeasured."""
+        return float(self.refinement.get("pair_sigma_factor", 1.0))
+
 
 def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict]:
     """The sigma scales and the refinement verdict ``monopair calibrate`` stored (defaults

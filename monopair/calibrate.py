@@ -15,11 +15,15 @@ refinement default, measured, and record both in the model's ONNX metadata.
    it raised the sum of the moderate and hard BEV/3D @0.5/0.7 cells; every cell's change is
    recorded.
 
-Steps 2-3 run once per ``solver.Weighting`` of the solve (the paper's 1/sigma, inverse
-variance); the model records the one with the larger gain, and the refinement uses it.
+Before steps 2-3 the solve is chosen on the calibration frames: each ``solver.Weighting``
+(the paper's 1/sigma, inverse variance) times each discount of sigma^k in the solve
+(``PAIR_SIGMA_FACTORS``; the pair head's errors are correlated with the detections' own, so
+its constraint is worth less than independent sigmas say). The model records the one with
+the largest gain there, and the refinement uses it; steps 2-3 are measured with it.
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
-(``{"default": bool, "weighting": str, "delta": {...}, "frames": N, ...}``),
+(``{"default": bool, "weighting": str, "pair_sigma_factor": float, "delta": {...},
+"frames": N, ...}``),
 ``monopair.calibration`` (coverage report). Needs the ``onnx`` package (train extra) to
 rewrite the file.
 """
@@ -245,33 +249,70 @@ def write_metadata(path: Path, out: Path, entries: dict[str, str]) -> None:
     onnx.save(proto, str(out))
 
 
+# candidates for RefineOptions.pair_sigma_factor (1: the paper's objective)
+PAIR_SIGMA_FACTORS = (1.0, 2.0, 4.0)
+
+
+@dataclass(frozen=True)
+class Solve:
+    """How the refinement is solved: the weighting and the discount of sigma^k."""
+
+    weighting: Weighting
+    pair_sigma_factor: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.weighting.value} x{self.pair_sigma_factor:g}"
+
+    def apply(self, detector: Detector) -> None:
+        detector.refine_options = replace(
+            detector.refine_options,
+            weighting=self.weighting,
+            pair_sigma_factor=self.pair_sigma_factor,
+        )
+
+
+def choose_solve(train: Frames, options: PipelineOptions, scale: SigmaScale) -> tuple[Solve, dict]:
+    """The solve whose refinement gains most (moderate+hard Car cells) on the calibration
+    frames, never on the frames it is reported on; also every candidate's gain."""
+    set_scale(train.detector, scale)
+    off = evaluate_val(train, options, refine=False)
+    gains = {}
+    for solve in (Solve(w, f) for w in Weighting for f in PAIR_SIGMA_FACTORS):
+        solve.apply(train.detector)
+        on = evaluate_val(train, options, refine=True)
+        gains[solve] = refinement_verdict({"off": off, "on": on}, len(train.frames))["car_gain_sum"]
+    best = max(gains, key=lambda solve: gains[solve])  # ties: the first, the paper's
+    return best, {solve.name: gain for solve, gain in gains.items()}
+
+
 @dataclass
-class WeightingRun:
-    """Steps 2-3 under one weighting of the solve."""
+class SolveRun:
+    """Steps 2-3 under one solve."""
 
     scale: SigmaScale
     ratios: Ratios
     verdict: dict
 
 
-def run_weighting(
+def run_solve(
     train: Frames,
     val: Frames,
     options: PipelineOptions,
-    weighting: Weighting,
+    solve: Solve,
     scale: SigmaScale,
     report_off: dict,
-) -> WeightingRun:
-    """Steps 2-3 with the solve weighted by ``weighting``: the location scale on top of
-    step 1's ``scale``, then coverage and the refinement's AP change against ``report_off``."""
+) -> SolveRun:
+    """Steps 2-3 with the refinement solved as ``solve``: the location scale on top of step
+    1's ``scale``, then coverage and the refinement's AP change against ``report_off``."""
     detector = train.detector
-    detector.refine_options = replace(detector.refine_options, weighting=weighting)
+    solve.apply(detector)
     scale = fit_location_scale(train, options, scale)
     set_scale(detector, scale)  # the posterior's location scale too, as the decoder applies it
     ratios = Ratios()
     report_on = evaluate_val(val, options, refine=True, ratios=ratios)
     verdict = refinement_verdict({"off": report_off, "on": report_on}, len(val.frames))
-    return WeightingRun(scale, ratios, verdict)
+    return SolveRun(scale, ratios, verdict)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -286,16 +327,16 @@ def main(args: argparse.Namespace) -> int:
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
-    # step 1 and the refinement-off report do not depend on the weighting: once
     base, raw = fit_scales(train, options)
+    solve, gains = choose_solve(train, options, base)
     set_scale(detector, base)
     report_off = evaluate_val(val, options, refine=False)
-    runs = {w: run_weighting(train, val, options, w, base, report_off) for w in Weighting}
-    best = max(Weighting, key=lambda w: runs[w].verdict["car_gain_sum"])  # ties: the paper's
-    scale, ratios = runs[best].scale, runs[best].ratios
-    verdict = runs[best].verdict | {
-        "weighting": best.value,
-        "car_gain_sum_by_weighting": {w.value: runs[w].verdict["car_gain_sum"] for w in Weighting},
+    run = run_solve(train, val, options, solve, base, report_off)
+    scale, ratios = run.scale, run.ratios
+    verdict = run.verdict | {
+        "weighting": solve.weighting.value,
+        "pair_sigma_factor": solve.pair_sigma_factor,
+        "car_gain_sum_by_solve_on_calibration_frames": gains,
     }
     calibration = {
         "train_frames": len(train_ids),
@@ -316,7 +357,7 @@ def main(args: argparse.Namespace) -> int:
         shares = " / ".join("-" if c[k] is None else f"{c[k]:.3f}" for k in SHARES)
         print(f"  {name:18s} n={c['n']:6d}  {shares}")
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
-    print(f"weighting: {best.value} (gain by weighting {verdict['car_gain_sum_by_weighting']})")
+    print(f"solve: {solve.name} (gain on the calibration frames by solve: {gains})")
     print(
         f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']})"
     )

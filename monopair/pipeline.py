@@ -56,15 +56,19 @@ class Detector:
         runtime: RuntimeOptions = RuntimeOptions(),
         refine_options: RefineOptions | None = None,
     ) -> None:
-        """``refine_options=None``: the solver's defaults with the model's measured weighting."""
+        """``refine_options=None``: the solver's defaults with the model's measured weighting
+        and pair sigma factor."""
         self.model = OnnxModel(model_path, runtime)
         self.layout = self.model.layout
         if refine_options is None:
+            info = self.model.info
             try:
-                weighting = Weighting(self.model.info.refine_weighting)
-            except ValueError as exc:
+                refine_options = RefineOptions(
+                    weighting=Weighting(info.refine_weighting),
+                    pair_sigma_factor=info.refine_pair_sigma_factor,
+                )
+            except (ValueError, TypeError) as exc:
                 raise ModelError(f"{model_path}: bad refinement metadata: {exc}") from exc
-            refine_options = RefineOptions(weighting=weighting)
         self.refine_options = refine_options
 
     @property

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from kitti.io import KittiObject, read_calib, write_label
 from kitti.iou import box2d_overlap_matrix
+from models.dataset import image_files
 from models.types import Detections
 
 from .images import decode_image
@@ -104,10 +105,7 @@ def build(
 
 
 def main(args: argparse.Namespace) -> int:
-    folder = Path(args.images)
-    images = sorted(p for p in folder.rglob("*") if p.suffix.lower() in (".png", ".jpg"))
-    if not images:
-        raise FileNotFoundError(f"{folder}: no .png/.jpg images")
+    images = image_files(args.images)
     detector = Detector(args.model) if args.model else Detector()
     rule = PseudoLabelRule(keep=args.keep, ignore=args.ignore, nms_iou=args.nms_iou)
     manifest = build(detector, images, Path(args.calib), Path(args.out), rule)

@@ -15,12 +15,12 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from models.dataset import IMAGE_SUFFIXES
 from models.types import Calibration
 
 from .images import decode_image
 from .pipeline import Detector, PipelineOptions
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 FOLDER_FPS = 10.0  # frames of a folder play at this rate (KITTI's camera runs at 10 Hz)
 
 

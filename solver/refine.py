@@ -53,8 +53,14 @@ class RefineOptions:
     # W of e^T W e: the paper's 1/sigma, or inverse variance (``Weighting``; a model records
     # the one ``monopair calibrate`` measured better)
     weighting: Weighting = Weighting.PAPER
+    # The solve uses sigma^k times this (gating and the reported sigma^k do not): > 1 discounts
+    # a pair head whose errors are correlated with the detections' own (a model records the
+    # factor ``monopair calibrate`` measured best; 1 is the paper's objective)
+    pair_sigma_factor: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.pair_sigma_factor) and self.pair_sigma_factor > 0):
+            raise ValueError(f"pair_sigma_factor must be positive, got {self.pair_sigma_factor}")
         if not self.min_depth > 0:
             raise ValueError(f"min_depth must be positive, got {self.min_depth}")
         if self.max_iterations < 1:
@@ -120,6 +126,8 @@ def refine(
     if bad.size:
         message = f"non-finite or non-positive inputs for detections {bad.tolist()}"
         return detections, _summary(graph, start, message)
+    if options.pair_sigma_factor != 1.0:
+        graph = replace(graph, sigma_k=graph.sigma_k * options.pair_sigma_factor)
 
     problem = build_problem(
         graph, options.formulation, options.min_depth, options.robust_scale, options.weighting

@@ -101,7 +101,7 @@ def test_refinement_default_follows_the_measured_gain():
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
-def test_the_refinement_solves_with_the_weighting_the_model_records(tmp_path):
+def test_the_refinement_solves_as_the_model_records(tmp_path):
     pytest.importorskip("onnx")  # the train extra rewrites metadata
     from models.runtime import METADATA_PREFIX, ModelError
     from monopair.calibrate import write_metadata
@@ -114,17 +114,24 @@ def test_the_refinement_solves_with_the_weighting_the_model_records(tmp_path):
         write_metadata(DEFAULT_MODEL, out, entry)
         return out
 
-    measured = model_with({"default": False, "weighting": "inverse_variance"})
-    assert Detector(measured).refine_options.weighting is Weighting.INVERSE_VARIANCE
-    assert Detector(model_with({"default": False})).refine_options.weighting is Weighting.PAPER
+    measured = model_with(
+        {"default": False, "weighting": "inverse_variance", "pair_sigma_factor": 2.0}
+    )
+    options = Detector(measured).refine_options
+    assert options.weighting is Weighting.INVERSE_VARIANCE and options.pair_sigma_factor == 2.0
+    unmeasured = Detector(model_with({"default": False})).refine_options
+    assert unmeasured.weighting is Weighting.PAPER and unmeasured.pair_sigma_factor == 1.0
     with pytest.raises(ModelError, match="bad refinement metadata.*'bogus'"):
         Detector(model_with({"default": False, "weighting": "bogus"}))
+    for factor in (0, -1, "x", None):
+        with pytest.raises(ModelError, match="bad refinement metadata"):
+            Detector(model_with({"default": False, "pair_sigma_factor": factor}))
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
 def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
     from kitti.dataset import KittiDataset
-    from monopair.calibrate import Frames, evaluate_val, fit_scales, run_weighting, set_scale
+    from monopair.calibrate import Frames, Solve, evaluate_val, fit_scales, run_solve, set_scale
     from monopair.cli import main
     from monopair.pipeline import Detector, PipelineOptions
     from solver import Weighting
@@ -137,7 +144,8 @@ def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
     base, _ = fit_scales(frames, options)
     set_scale(detector, base)
     off = evaluate_val(frames, options, refine=False)
-    run = run_weighting(frames, frames, options, Weighting.PAPER, base, off)
+    run = run_solve(frames, frames, options, Solve(Weighting.PAPER, 2.0), base, off)
     # the posterior's location scale (fitted last) is in force while val is measured
     assert detector.model.info.sigma_scale == run.scale
     assert detector.refine_options.weighting is Weighting.PAPER
+    assert detector.refine_options.pair_sigma_factor == 2.0

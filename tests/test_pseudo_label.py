@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from kitti.io import read_label
+from models.dataset import image_files
 from models.layout import Layout
 from models.runtime import DEFAULT_MODEL
 from models.types import Detections
@@ -89,3 +90,16 @@ def test_pseudo_labelled_frames_train_the_2d_branches_only(tmp_path):
     sample = make_sample(loaded[0], layout, rng, augment=None)
     assert sample["mask"].sum() == len(loaded[0].objects)  # 2D targets for every pseudo label
     assert sample["mask_3d"].sum() == 0 and sample["pair_mask"].sum() == 0
+
+
+def test_image_folders_are_listed_recursively_and_an_empty_one_is_an_error(tmp_path):
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    for name in ("a/b/2.PNG", "a/1.jpg", "notes.txt", "a/3.jpeg"):
+        (tmp_path / name).write_bytes(b"")
+    assert [p.relative_to(tmp_path).as_posix() for p in image_files(tmp_path)] == [
+        "a/1.jpg",
+        "a/3.jpeg",
+        "a/b/2.PNG",
+    ]
+    with pytest.raises(FileNotFoundError, match="no .png/.jpg/.jpeg images"):
+        image_files(tmp_path / "a" / "b" / "empty_dir_missing")

@@ -532,3 +532,17 @@ def test_sigma_per_axis_weights_each_axis():
     assert summary.usable
     np.testing.assert_allclose(out.depth, det.depth, atol=0.05)
     assert abs(np.diff(both.depth)[0]) > 1.0
+
+
+def test_pair_sigma_factor_discounts_the_pairs_as_wider_sigma_k_would():
+    _, det, pairs = _scene(11, n=10)
+    wider = replace(pairs, sigma=pairs.sigma * 3.0)
+    discounted, _ = refine(det, pairs, CALIB, replace(PLAIN, pair_sigma_factor=3.0))
+    reference, _ = refine(det, wider, CALIB, PLAIN)
+    np.testing.assert_allclose(_vertices(discounted), _vertices(reference), rtol=1e-9, atol=1e-9)
+    full, _ = refine(det, pairs, CALIB, PLAIN)
+    moved = [np.abs(out.depth - det.depth).sum() for out in (full, discounted)]
+    assert moved[1] < moved[0]  # a discounted pair head pulls the depths less
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="pair_sigma_factor"):
+            RefineOptions(pair_sigma_factor=bad)
