@@ -27,12 +27,13 @@ PEAK_INDICES = "peak_indices"
 class SigmaScale:
     """Calibration factors of the network's sigmas (fitted on train frames by
     ``monopair calibrate`` so that 1 sigma covers ~68% of errors; stored in the ONNX metadata):
-    sigma_z, sigma_uv, sigma^k per axis, and the refined objects' posterior location sigma."""
+    sigma_z, sigma_uv, sigma^k per axis, and the refined objects' posterior location sigma
+    per axis (x, y, z)."""
 
     depth: float = 1.0
     offset_3d: float = 1.0
     pair: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    location: float = 1.0
+    location: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -40,14 +41,19 @@ class SigmaScale:
     @classmethod
     def from_json(cls, text: str) -> SigmaScale:
         raw = json.loads(text)
+        location = raw["location"]  # one number for all axes in models calibrated before
         scale = cls(
             depth=float(raw["depth"]),
             offset_3d=float(raw["offset_3d"]),
             pair=tuple(float(v) for v in raw["pair"]),  # type: ignore[arg-type]
-            location=float(raw["location"]),
+            location=tuple(  # type: ignore[arg-type]
+                float(v) for v in (location if isinstance(location, list) else [location] * 3)
+            ),
         )
-        values = [scale.depth, scale.offset_3d, *scale.pair, scale.location]
-        if len(scale.pair) != 3 or not all(np.isfinite(v) and v > 0 for v in values):
+        values = [scale.depth, scale.offset_3d, *scale.pair, *scale.location]
+        if (len(scale.pair), len(scale.location)) != (3, 3) or not all(
+            np.isfinite(v) and v > 0 for v in values
+        ):
             raise ValueError(f"sigma scales must be positive and finite, got {raw}")
         return scale
 

@@ -189,14 +189,14 @@ def fit_scales(train: Frames, options: PipelineOptions) -> tuple[SigmaScale, Rat
 
 
 def fit_location_scale(train: Frames, options: PipelineOptions, scale: SigmaScale) -> SigmaScale:
-    """Step 2: ``scale`` plus the refined objects' posterior location scale, under the
-    detector's current refine options."""
-    set_scale(train.detector, replace(scale, location=1.0))
+    """Step 2: ``scale`` plus the refined objects' posterior location scale per axis, under
+    the detector's current refine options."""
+    set_scale(train.detector, replace(scale, location=(1.0, 1.0, 1.0)))
     posterior = Ratios()
     for frame, result, calib in train.results(replace(options, refine=True)):
         collect(result, train.ds.label(frame), calib, train.detector.classes, posterior)
-    location = float(_quantile(np.asarray(posterior.location).reshape(-1)))
-    return replace(scale, location=location if posterior.location else 1.0)
+    x, y, z = (float(v) for v in _quantile(posterior.location, axis=0))
+    return replace(scale, location=(x, y, z))
 
 
 def set_scale(detector: Detector, scale: SigmaScale) -> None:

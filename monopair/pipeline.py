@@ -136,11 +136,12 @@ class Detector:
         summary = None
         if self.refines(options):
             detections, summary = refine(detections, pairs, calib, self.refine_options)
-            if scale.location != 1.0:
+            if scale.location != (1.0, 1.0, 1.0):
                 sigma = np.where(
-                    detections.refined[:, None], detections.sigma_location * scale.location,
+                    detections.refined[:, None],
+                    detections.sigma_location * np.asarray(scale.location),
                     detections.sigma_location,
-                )  # fmt: skip
+                )
                 detections = replace(detections, sigma_location=sigma)
         _lap(timings, "pair_solve", tic)
         return DetectionResult(detections, pairs, summary, image_size, timings)

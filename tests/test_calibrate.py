@@ -36,9 +36,12 @@ def test_decoder_applies_the_sigma_scales():
 
 
 def test_sigma_scale_json_round_trip_and_validation():
-    scale = SigmaScale(depth=0.6, offset_3d=1.4, pair=(0.3, 0.5, 0.9), location=1.2)
+    scale = SigmaScale(depth=0.6, offset_3d=1.4, pair=(0.3, 0.5, 0.9), location=(1.2, 0.8, 1.1))
     assert SigmaScale.from_json(scale.to_json()) == scale
-    for bad in ({"depth": -1}, {"pair": [1, 1]}, {"location": float("nan")}):
+    older = json.loads(scale.to_json()) | {"location": 1.2}  # one scale for all axes
+    assert SigmaScale.from_json(json.dumps(older)).location == (1.2, 1.2, 1.2)
+    for bad in ({"depth": -1}, {"pair": [1, 1]}, {"location": float("nan")},
+                {"location": [1, 1]}, {"location": [1, -1, 1]}):  # fmt: skip
         raw = json.loads(scale.to_json()) | bad
         with pytest.raises(ValueError):
             SigmaScale.from_json(json.dumps(raw))
