@@ -18,7 +18,7 @@ import json
 import platform
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -249,7 +249,7 @@ def timing(
     sizes: Sequence[tuple[int, int]],
     repeats: int,
     seed: int,
-    weighting: Weighting = Weighting.PAPER,
+    base: RefineOptions = RefineOptions(),
 ) -> list[dict[str, float | int]]:
     """Median / p99 of the Ceres solve (wall) and of the whole ``refine`` call (wall and this
     thread's CPU time, which a busy machine inflates less), both formulations on the same
@@ -267,7 +267,7 @@ def timing(
             calib = Calibration(scene.layout.P)
             for f in formulations if k % 2 else formulations[::-1]:
                 wall, cpu = time.perf_counter(), time.thread_time()
-                options = RefineOptions(f, weighting=weighting)
+                options = replace(base, formulation=f)
                 _, summary = refine(scene.detections, scene.pairs, calib, options)
                 cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
                 if k < 3:
@@ -360,7 +360,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--weighting", type=Weighting, choices=list(Weighting), default=Weighting.PAPER,
         help="W of the solve: paper (1/sigma) or inverse_variance (1/sigma^2)",
     )  # fmt: skip
+    parser.add_argument(
+        "--pair-sigma-factor", type=float, default=1.0,
+        help="the solve's factor on sigma^k (RefineOptions.pair_sigma_factor)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    base = RefineOptions(weighting=args.weighting, pair_sigma_factor=args.pair_sigma_factor)
 
     results: dict[str, object] = {
         "command": "python -m bench.solver " + " ".join(argv or []),
@@ -383,7 +388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             rng = np.random.default_rng(args.seed + 1)
             scenes = [observe(rng, layout, noise) for layout in layouts]
             row: dict[str, float | str] = {"source": source, "condition": condition}
-            row.update(accuracy(scenes, RefineOptions(weighting=args.weighting)))
+            row.update(accuracy(scenes, base))
             acc_rows.append(row)
     results["accuracy"] = acc_rows
     print("## Accuracy: mean 3D centre error of paired cars\n")
@@ -391,7 +396,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if not args.no_timing:
         sizes = [tuple(int(v) for v in size.split(":")) for size in args.sizes.split(",")]
-        rows = timing([(n, m) for n, m in sizes], args.repeats, args.seed, args.weighting)
+        rows = timing([(n, m) for n, m in sizes], args.repeats, args.seed, base)
         results["timing"] = rows
         print("## Timing per frame, single thread\n")
         print(_timing_table(rows))
