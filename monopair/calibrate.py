@@ -23,9 +23,8 @@ the largest gain there, and the refinement uses it; steps 2-3 are measured with 
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
 (``{"default": bool, "weighting": str, "pair_sigma_factor": float, "delta": {...},
-"frames": N, ...}``),
-``monopair.calibration`` (coverage report). Needs the ``onnx`` package (train extra) to
-rewrite the file.
+"frames": N, ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
+(train extra) to rewrite the file.
 """
 
 from __future__ import annotations
