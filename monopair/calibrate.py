@@ -327,8 +327,7 @@ def main(args: argparse.Namespace) -> int:
     train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
     base, raw = fit_scales(train, options)
-    solve, gains = choose_solve(train, options, base)
-    set_scale(detector, base)
+    solve, gains = choose_solve(train, options, base)  # leaves ``base`` in force
     report_off = evaluate_val(val, options, refine=False)
     run = run_solve(train, val, options, solve, base, report_off)
     scale, ratios = run.scale, run.ratios

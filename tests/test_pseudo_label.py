@@ -101,5 +101,6 @@ def test_image_folders_are_listed_recursively_and_an_empty_one_is_an_error(tmp_p
         "a/3.jpeg",
         "a/b/2.PNG",
     ]
+    (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no .png/.jpg/.jpeg images"):
-        image_files(tmp_path / "a" / "b" / "empty_dir_missing")
+        image_files(tmp_path / "empty")
