@@ -361,11 +361,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="W of the solve: paper (1/sigma) or inverse_variance (1/sigma^2)",
     )  # fmt: skip
     parser.add_argument(
-        "--pair-sigma-factor", type=float, default=1.0,
-        help="the solve's factor on sigma^k (RefineOptions.pair_sigma_factor)",
+        "--pair-sigma-factor", type=float, nargs="+", default=[1.0], metavar="F",
+        help="the solve's factor on sigma^k: one, or x y z (RefineOptions.pair_sigma_factor)",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    base = RefineOptions(weighting=args.weighting, pair_sigma_factor=args.pair_sigma_factor)
+    factor = args.pair_sigma_factor
+    try:
+        base = RefineOptions(
+            weighting=args.weighting, pair_sigma_factor=factor[0] if len(factor) == 1 else factor
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
 
     results: dict[str, object] = {
         "command": "python -m bench.solver " + " ".join(argv or []),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,10 +71,11 @@ class ModelInfo:
         return str(self.refinement.get("weighting", "paper"))
 
     @property
-    def refine_pair_sigma_factor(self) -> float:
-        """The factor on sigma^k in the solve that ``monopair calibrate`` measured best
-        (``RefineOptions.pair_sigma_factor``); 1 (the paper's) when unmeasured."""
-        return float(self.refinement.get("pair_sigma_factor", 1.0))
+    def refine_pair_sigma_factor(self) -> float | Sequence[float]:
+        """The factors on sigma^k in the solve (one, or one per axis of k^v) that ``monopair
+        calibrate`` measured best (``RefineOptions.pair_sigma_factor`` validates them); 1 (the
+        paper's) when unmeasured."""
+        return self.refinement.get("pair_sigma_factor", 1.0)
 
 
 def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict]:

@@ -17,12 +17,13 @@ refinement default, measured, and record both in the model's ONNX metadata.
 
 Before steps 2-3 the solve is chosen on the calibration frames: each ``solver.Weighting``
 (the paper's 1/sigma, inverse variance) times each discount of sigma^k in the solve
-(``PAIR_SIGMA_FACTORS``; the pair head's errors are correlated with the detections' own, so
-its constraint is worth less than independent sigmas say). The model records the one with
+(``PAIR_SIGMA_FACTORS`` on all three axes of k^v, or with its y axis left out; the pair
+head's errors are correlated with the detections' own, so its constraint is worth less than
+independent sigmas say). The model records the one with
 the largest gain there, and the refinement uses it; steps 2-3 are measured with it.
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
-(``{"default": bool, "weighting": str, "pair_sigma_factor": float, "delta": {...},
+(``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z], "delta": {...},
 "frames": N, ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
 (train extra) to rewrite the file.
 """
@@ -248,20 +249,24 @@ def write_metadata(path: Path, out: Path, entries: dict[str, str]) -> None:
     onnx.save(proto, str(out))
 
 
-# candidates for RefineOptions.pair_sigma_factor (1: the paper's objective)
-PAIR_SIGMA_FACTORS = (1.0, 2.0, 4.0)
+# candidates for RefineOptions.pair_sigma_factor (1: the paper's objective), each on all three
+# axes of k^v and with y left out in effect (x Y_LEFT_OUT: weight <= 1e-3 of the pair's)
+PAIR_SIGMA_FACTORS = (1.0, 2.0, 4.0, 8.0)
+Y_LEFT_OUT = 1000.0
 
 
 @dataclass(frozen=True)
 class Solve:
-    """How the refinement is solved: the weighting and the discount of sigma^k."""
+    """How the refinement is solved: the weighting and the discount of sigma^k per axis."""
 
     weighting: Weighting
-    pair_sigma_factor: float
+    pair_sigma_factor: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     @property
     def name(self) -> str:
-        return f"{self.weighting.value} x{self.pair_sigma_factor:g}"
+        fx, fy, fz = self.pair_sigma_factor
+        factor = f"x{fx:g}" if fx == fy == fz else f"x{fx:g}/{fy:g}/{fz:g}"
+        return f"{self.weighting.value} {factor}"
 
     def apply(self, detector: Detector) -> None:
         detector.refine_options = replace(
@@ -271,13 +276,23 @@ class Solve:
         )
 
 
+def solve_candidates() -> list[Solve]:
+    """Every solve ``choose_solve`` measures: weighting x factor x (y kept, y left out)."""
+    return [
+        Solve(w, (f, fy, f))
+        for w in Weighting
+        for f in PAIR_SIGMA_FACTORS
+        for fy in (f, Y_LEFT_OUT)
+    ]
+
+
 def choose_solve(train: Frames, options: PipelineOptions, scale: SigmaScale) -> tuple[Solve, dict]:
     """The solve whose refinement gains most (moderate+hard Car cells) on the calibration
     frames, never on the frames it is reported on; also every candidate's gain."""
     set_scale(train.detector, scale)
     off = evaluate_val(train, options, refine=False)
     gains = {}
-    for solve in (Solve(w, f) for w in Weighting for f in PAIR_SIGMA_FACTORS):
+    for solve in solve_candidates():
         solve.apply(train.detector)
         on = evaluate_val(train, options, refine=True)
         gains[solve] = refinement_verdict({"off": off, "on": on}, len(train.frames))["car_gain_sum"]
@@ -333,7 +348,7 @@ def main(args: argparse.Namespace) -> int:
     scale, ratios = run.scale, run.ratios
     verdict = run.verdict | {
         "weighting": solve.weighting.value,
-        "pair_sigma_factor": solve.pair_sigma_factor,
+        "pair_sigma_factor": list(solve.pair_sigma_factor),
         "car_gain_sum_by_solve_on_calibration_frames": gains,
     }
     calibration = {

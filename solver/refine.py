@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -53,14 +54,24 @@ class RefineOptions:
     # W of e^T W e: the paper's 1/sigma, or inverse variance (``Weighting``; a model records
     # the one ``monopair calibrate`` measured better)
     weighting: Weighting = Weighting.PAPER
-    # The solve uses sigma^k times this (gating and the reported sigma^k do not): > 1 discounts
-    # a pair head whose errors are correlated with the detections' own (a model records the
-    # factor ``monopair calibrate`` measured best; 1 is the paper's objective)
-    pair_sigma_factor: float = 1.0
+    # The solve uses sigma^k times this, per axis (x, y, z) of k^v; one number is all three
+    # (gating and the reported sigma^k do not): > 1 discounts a pair head whose errors are
+    # correlated with the detections' own (a model records the factors ``monopair calibrate``
+    # measured best; 1 is the paper's objective). Stored as a 3-tuple.
+    pair_sigma_factor: float | Sequence[float] = 1.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.pair_sigma_factor) and self.pair_sigma_factor > 0):
-            raise ValueError(f"pair_sigma_factor must be positive, got {self.pair_sigma_factor}")
+        try:
+            factor = np.asarray(self.pair_sigma_factor, dtype=float)
+        except (TypeError, ValueError):
+            factor = np.full(1, np.nan)
+        if factor.shape not in ((), (3,)) or not np.all(np.isfinite(factor) & (factor > 0)):
+            raise ValueError(
+                f"pair_sigma_factor must be one or three positive numbers, got "
+                f"{self.pair_sigma_factor!r}"
+            )
+        per_axis = tuple(float(f) for f in np.broadcast_to(factor, (3,)))
+        object.__setattr__(self, "pair_sigma_factor", per_axis)
         if not self.min_depth > 0:
             raise ValueError(f"min_depth must be positive, got {self.min_depth}")
         if self.max_iterations < 1:
@@ -126,8 +137,8 @@ def refine(
     if bad.size:
         message = f"non-finite or non-positive inputs for detections {bad.tolist()}"
         return detections, _summary(graph, start, message)
-    if options.pair_sigma_factor != 1.0:
-        graph = replace(graph, sigma_k=graph.sigma_k * options.pair_sigma_factor)
+    if options.pair_sigma_factor != (1.0, 1.0, 1.0):
+        graph = replace(graph, sigma_k=graph.sigma_k * np.asarray(options.pair_sigma_factor))
 
     problem = build_problem(
         graph, options.formulation, options.min_depth, options.robust_scale, options.weighting

@@ -121,12 +121,16 @@ def test_the_refinement_solves_as_the_model_records(tmp_path):
         {"default": False, "weighting": "inverse_variance", "pair_sigma_factor": 2.0}
     )
     options = Detector(measured).refine_options
-    assert options.weighting is Weighting.INVERSE_VARIANCE and options.pair_sigma_factor == 2.0
+    assert options.weighting is Weighting.INVERSE_VARIANCE
+    assert options.pair_sigma_factor == (2.0, 2.0, 2.0)  # one number (older models): all axes
+    per_axis = model_with({"default": False, "pair_sigma_factor": [2.0, 1000.0, 4.0]})
+    assert Detector(per_axis).refine_options.pair_sigma_factor == (2.0, 1000.0, 4.0)
     unmeasured = Detector(model_with({"default": False})).refine_options
-    assert unmeasured.weighting is Weighting.PAPER and unmeasured.pair_sigma_factor == 1.0
+    assert unmeasured.weighting is Weighting.PAPER
+    assert unmeasured.pair_sigma_factor == (1.0, 1.0, 1.0)
     with pytest.raises(ModelError, match="bad refinement metadata.*'bogus'"):
         Detector(model_with({"default": False, "weighting": "bogus"}))
-    for factor in (0, -1, "x", None):
+    for factor in (0, -1, "x", None, [1.0, 2.0], [1.0, 0.0, 1.0]):
         with pytest.raises(ModelError, match="bad refinement metadata"):
             Detector(model_with({"default": False, "pair_sigma_factor": factor}))
 
@@ -147,8 +151,8 @@ def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
     base, _ = fit_scales(frames, options)
     set_scale(detector, base)
     off = evaluate_val(frames, options, refine=False)
-    run = run_solve(frames, frames, options, Solve(Weighting.PAPER, 2.0), base, off)
+    run = run_solve(frames, frames, options, Solve(Weighting.PAPER, (2.0, 2.0, 2.0)), base, off)
     # the posterior's location scale (fitted last) is in force while val is measured
     assert detector.model.info.sigma_scale == run.scale
     assert detector.refine_options.weighting is Weighting.PAPER
-    assert detector.refine_options.pair_sigma_factor == 2.0
+    assert detector.refine_options.pair_sigma_factor == (2.0, 2.0, 2.0)

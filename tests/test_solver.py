@@ -17,7 +17,7 @@ from models.geometry import (
     rotation_y_to_alpha,
 )
 from models.pairs import match_pairs
-from models.types import Calibration, Detections, PairConstraints
+from models.types import Calibration, Detections, PairConstraints, sigma_per_axis
 from solver import (
     Formulation,
     RefineOptions,
@@ -543,6 +543,16 @@ def test_pair_sigma_factor_discounts_the_pairs_as_wider_sigma_k_would():
     full, _ = refine(det, pairs, CALIB, PLAIN)
     moved = [np.abs(out.depth - det.depth).sum() for out in (full, discounted)]
     assert moved[1] < moved[0]  # a discounted pair head pulls the depths less
-    for bad in (0.0, -1.0, float("nan"), float("inf")):
+    for bad in (0.0, -1.0, float("nan"), float("inf"), (1.0, 2.0), (1.0, 0.0, 1.0), "x", None):
         with pytest.raises(ValueError, match="pair_sigma_factor"):
-            RefineOptions(pair_sigma_factor=bad)
+            RefineOptions(pair_sigma_factor=bad)  # type: ignore[arg-type]
+
+
+def test_pair_sigma_factor_per_axis_widens_only_its_axis():
+    _, det, pairs = _scene(12, n=10)
+    per_axis = np.array([1.0, 5.0, 2.0])
+    wider = replace(pairs, sigma=sigma_per_axis(pairs.sigma, len(pairs)) * per_axis)
+    discounted, _ = refine(det, pairs, CALIB, replace(PLAIN, pair_sigma_factor=(1.0, 5.0, 2.0)))
+    reference, _ = refine(det, wider, CALIB, PLAIN)
+    np.testing.assert_allclose(_vertices(discounted), _vertices(reference), rtol=1e-9, atol=1e-9)
+    assert RefineOptions(pair_sigma_factor=3.0).pair_sigma_factor == (3.0, 3.0, 3.0)
