@@ -165,21 +165,30 @@ def car_pair_count(rows: list[KittiObject]) -> int:
     return stats.pairs["Car"]
 
 
+TABLE2_HEADER = (
+    "| Method | BEV@0.5 E | M | H | 3D@0.5 E | M | H | BEV@0.7 E | M | H | 3D@0.7 E | M | H |"
+)
+
+
+def table2_cells(report: dict) -> list[float]:
+    """Car AP40 in the paper's Table 2 order: BEV@0.5, 3D@0.5, BEV@0.7, 3D@0.7, each E/M/H."""
+    car = report["Car"]
+    return (
+        car["loose"]["bev"]["AP40"]
+        + car["loose"]["3d"]["AP40"]
+        + car["strict"]["bev"]["AP40"]
+        + car["strict"]["3d"]["AP40"]
+    )
+
+
 def table2(report_off: dict, report_on: dict, times: dict) -> str:
     def row(name: str, rep: dict, ms: float) -> str:
-        car = rep["Car"]
-        cells = (
-            car["loose"]["bev"]["AP40"]
-            + car["loose"]["3d"]["AP40"]
-            + car["strict"]["bev"]["AP40"]
-            + car["strict"]["3d"]["AP40"]
-        )
-        return f"| {name} | " + " | ".join(f"{v:.2f}" for v in cells) + f" | {ms:.1f} |"
+        return f"| {name} | " + " | ".join(f"{v:.2f}" for v in table2_cells(rep)) + f" | {ms:.1f} |"
 
     base = float(np.median(times["network_and_decode"]))
     solve = float(np.median(times["pair_solve"]))
     lines = [
-        "| Method | BEV@0.5 E | M | H | 3D@0.5 E | M | H | BEV@0.7 E | M | H | 3D@0.7 E | M | H | RT (ms) |",
+        TABLE2_HEADER + " RT (ms) |",
         "|---|" + "---|" * 13,
         row("+sigma (refinement off)", report_off, base),
         row("MonoPair (refinement on)", report_on, base + solve),
