@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from .dataset import Augment, Frame, load_frames, load_real_frames, make_sample
 from .layout import Layout, branches_with_pair_sigma, check_compatible
-from .losses import VARIANTS, monopair_loss
+from .losses import VARIANTS, LossWeights, monopair_loss
 from .network import MonoPairNet, NetworkConfig, normalize
 
 
@@ -36,6 +36,8 @@ class TrainConfig:
     lr_drops: tuple[float, ...] = (0.65, 0.85)  # fractions of training, x0.1 each
     warmup_iters: int = 200
     variant: str = "monopair"
+    # weights of the loss terms (losses.LossWeights; e.g. {"pair": 3.0} in a config file)
+    loss_weights: LossWeights = field(default_factory=LossWeights)
     seed: int = 0
     bf16: bool = True
     augment: Augment = field(default_factory=Augment)
@@ -57,6 +59,7 @@ class TrainConfig:
         raw = json.loads(Path(path).read_text())
         raw["network"] = NetworkConfig.from_dict(raw.get("network", {}))
         raw["augment"] = Augment(**raw.get("augment", {}))
+        raw["loss_weights"] = LossWeights(**raw.get("loss_weights", {}))
         raw["input_size"] = tuple(raw.get("input_size", (192, 640)))
         raw["lr_drops"] = tuple(raw.get("lr_drops", ()))
         return cls(**raw)
@@ -244,7 +247,7 @@ def train(
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                     raw = net(normalize(batch["image"], layout))
-                terms = monopair_loss(raw, batch, cfg.variant)
+                terms = monopair_loss(raw, batch, cfg.variant, cfg.loss_weights)
                 opt.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), 35.0)

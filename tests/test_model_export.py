@@ -1,5 +1,6 @@
 """Training smoke run -> ONNX export -> validated runtime: the path that makes the default model."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -76,6 +77,7 @@ def test_resume_continues_from_the_last_epoch(smoke_run, tmp_path):
 def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path):
     import torch
 
+    from models.losses import LossWeights
     from models.network import MonoPairNet, NetworkConfig
     from models.train import TrainConfig, init_weights
 
@@ -97,6 +99,7 @@ def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path
         # the smoke data's own train frames stand in for pseudo-labelled real ones
         "pseudo_labels": str(run.parent / "data"),
         "pseudo_repeat": 2,
+        "loss_weights": {"pair": 3.0},
     }
     (tmp_path / "stage2.json").write_text(json.dumps(config))
     from monopair.cli import main
@@ -108,8 +111,18 @@ def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path
     assert second["epoch"] == 0  # a fresh schedule, not a resume
     pseudo = second["data"]["pseudo_labels"]
     assert pseudo["repeat"] == 2 and pseudo["frames"] == second["data"]["frames"]
-    rows = (tmp_path / "run2" / "log.csv").read_text().splitlines()[1:]
+    log = (tmp_path / "run2" / "log.csv").read_text().splitlines()
+    rows = log[1:]
     assert len(rows) == 3 * second["data"]["frames"] // config["batch_size"]  # 1 + 2 copies
+    # the config's loss weights are the ones the total was summed with
+    assert second["train_config"]["loss_weights"]["pair"] == 3.0
+    for row in csv.DictReader(log):
+        terms = {
+            k: float(v) for k, v in row.items() if k not in ("epoch", "iter", "lr", "img_per_s")
+        }
+        weights = LossWeights(pair=3.0)
+        expected = sum(getattr(weights, k) * terms[k] for k in vars(weights))
+        assert terms["total"] == pytest.approx(expected, abs=1e-3)
 
 
 def test_exported_model_carries_layout_and_runs(smoke_run):
