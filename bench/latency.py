@@ -41,7 +41,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +59,7 @@ from models.types import Calibration, Detections, PairConstraints
 from monopair.images import decode_image
 from monopair.pipeline import DetectionResult, Detector, PipelineOptions, with_location_sigma
 from monopair.serialize import result_to_dict
-from solver import Formulation, RefineOptions, refine
+from solver import Formulation, refine
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO / "data" / "kitti_synth_v2"
@@ -206,27 +206,49 @@ def naive_preprocess(image_rgb: NDArray[np.uint8], layout: Layout) -> NDArray[np
 # ----------------------------------------------------------------------------- model facts
 
 
+def tensor_shapes(model: onnx.ModelProto, names: Sequence[str]) -> dict[str, list[int]]:
+    """Shapes of the named tensors at batch 1, measured by one ONNX Runtime run on zeros
+    (static inference leaves dims unknown behind computed pads, e.g. EfficientNet's)."""
+    import onnxruntime as ort
+    from onnx import helper
+
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    known = {o.name for o in probe.graph.output}
+    probe.graph.output.extend(
+        helper.make_empty_tensor_value_info(n) for n in names if n not in known
+    )
+    session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
+    inits = {i.name for i in model.graph.initializer}
+    feeds = {}
+    for value in model.graph.input:
+        if value.name in inits:
+            continue
+        dims = [d.dim_value or 1 for d in value.type.tensor_type.shape.dim]
+        dtype = helper.tensor_dtype_to_np_dtype(value.type.tensor_type.elem_type)
+        feeds[value.name] = np.zeros(dims, dtype=dtype)
+    outputs = [o.name for o in session.get_outputs()]
+    values = session.run(outputs, feeds)
+    return {n: list(v.shape) for n, v in zip(outputs, values, strict=True) if n in names}
+
+
 def conv_flops(model: onnx.ModelProto) -> int:
-    """FLOPs (2 x multiply-adds) of the Conv / ConvTranspose / MatMul / Gemm nodes, from
-    the graph with inferred shapes (batch 1)."""
-    inferred = onnx.shape_inference.infer_shapes(model)
-    graph = inferred.graph
-    shapes = {
-        v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
-        for v in [*graph.value_info, *graph.output, *graph.input]
-    }
-    shapes.update({i.name: list(i.dims) for i in graph.initializer})
+    """FLOPs (2 x multiply-adds) of the Conv / ConvTranspose / MatMul / Gemm nodes at batch 1."""
+    counted = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+    nodes = [n for n in model.graph.node if n.op_type in counted]
+    weights = {i.name: list(i.dims) for i in model.graph.initializer}
+    shapes = tensor_shapes(model, sorted({t for n in nodes for t in (n.input[0], n.output[0])}))
+    shapes.update(weights)
     macs = 0
-    for node in graph.node:
+    for node in nodes:
+        x, out = shapes[node.input[0]], shapes[node.output[0]]
         if node.op_type == "Conv":
-            out, w = shapes[node.output[0]], shapes[node.input[1]]
+            w = shapes[node.input[1]]
             macs += int(np.prod(out[1:])) * int(np.prod(w[1:]))  # (Cout H W) x (Cin/g kh kw)
         elif node.op_type == "ConvTranspose":
-            x, w = shapes[node.input[0]], shapes[node.input[1]]
-            macs += int(np.prod(x[1:])) * int(np.prod(w[1:]))
-        elif node.op_type in ("MatMul", "Gemm"):
-            a, out = shapes[node.input[0]], shapes[node.output[0]]
-            macs += int(np.prod(out)) * int(a[-1])
+            macs += int(np.prod(x[1:])) * int(np.prod(shapes[node.input[1]][1:]))
+        else:
+            macs += int(np.prod(out)) * int(x[-1])
     return 2 * macs
 
 
@@ -642,7 +664,8 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     decoded = [head_decode(i, outputs) for i in range(len(frames))]
 
     # --- pair solve
-    opts = {f: RefineOptions(formulation=f) for f in Formulation}
+    # the solve the model records (its weighting and pair sigma factor), as the service runs it
+    opts = {f: replace(detector.refine_options, formulation=f) for f in Formulation}
 
     def solve(k: int, f: Formulation) -> object:
         dets, pairs = decoded[k % len(decoded)]

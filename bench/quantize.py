@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -267,12 +268,14 @@ def quantize_int8(
     image_paths: Sequence[Path],
     calibrate_method: str = "minmax",
     fuse: bool = True,
+    keep_fp32: Sequence[str] = (),
 ) -> None:
     """Static QDQ int8 of the fp32 export ``fp32_path``, calibrated on ``image_paths``.
 
     With ``fuse`` the heads are fused first and their block-diagonal 1x1 becomes an integer
     GEMM with float output (``fuse_heads(pointwise_as_matmul=True)``); without, each head's
-    last conv stays fp32. Either way nothing after the heads' last layer is quantised."""
+    last conv stays fp32. Either way nothing after the heads' last layer is quantised.
+    Nodes whose names match a regular expression of ``keep_fp32`` stay fp32 too."""
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -316,6 +319,12 @@ def quantize_int8(
             onnx.save(source, str(graph))
             exclude = final_head_convs(source)
         quant_pre_process(str(graph), str(prepared), skip_symbolic_shape=True)
+        patterns = [re.compile(p) for p in keep_fp32]
+        exclude += [
+            n.name
+            for n in onnx.load(str(prepared)).graph.node
+            if any(p.search(n.name) for p in patterns)
+        ]
         quantize_static(
             str(prepared),
             str(out_path),
@@ -343,6 +352,7 @@ def quantize_int8(
                 "format": "QDQ, uint8 activations, int8 per-channel weights",
                 "fused_heads": fuse,
                 "calibration": {"method": calibrate_method, "frames": len(image_paths)},
+                "kept_fp32": list(keep_fp32),
             }
         ),
     }
@@ -418,6 +428,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--no-fuse", action="store_true", help="int8 without fusing the heads (slower)"
     )
     parser.add_argument(
+        "--keep-fp32",
+        action="append",
+        default=[],
+        metavar="REGEX",
+        help="leave nodes whose name matches fp32 (repeatable), e.g. '_depthwise_conv'",
+    )
+    parser.add_argument(
         "--verdict",
         nargs=2,
         metavar=("FP32_JSON", "INT8_JSON"),
@@ -455,7 +472,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"wrote {args.out_fused}; worst relative error vs fp32 {max(err.values()):.1e}")
     if args.out_int8:
         images = split_images(Path(args.data), args.split, args.frames)
-        quantize_int8(args.model, args.out_int8, images, args.method, fuse=not args.no_fuse)
+        quantize_int8(
+            args.model, args.out_int8, images, args.method, not args.no_fuse, args.keep_fp32
+        )
         err = output_agreement(reference, OnnxModel(args.out_int8), check)
         print(f"wrote {args.out_int8} ({len(images)} calibration frames, {args.method})")
         for name, value in err.items():

@@ -4,6 +4,7 @@ No timing is asserted anywhere: these check that the faster paths compute the sa
 """
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -213,6 +214,30 @@ def test_int8_quantises_the_convs_but_not_the_regressions(tiny_model, scene_imag
     assert max(err.values()) < 0.25  # 8-bit activations: a few percent, not garbage
 
 
+def test_int8_leaves_the_layers_it_is_told_to_keep_fp32(tiny_model, scene_images, tmp_path):
+    """EfficientNet-Lite's stem and first blocks lose most to int8 (docs/performance.md):
+    ``keep_fp32`` leaves the matching nodes in float, and the file says which."""
+    first_conv = next(n.name for n in onnx.load(str(tiny_model)).graph.node if n.op_type == "Conv")
+    int8_path = tmp_path / "int8_keep.onnx"
+    quantize_int8(tiny_model, int8_path, scene_images, keep_fp32=[re.escape(first_conv) + "$"])
+    proto = onnx.load(str(int8_path))
+    producers = {o: n for n in proto.graph.node for o in n.output}
+    inits = {i.name: i for i in proto.graph.initializer}
+    kept = next(n for n in proto.graph.node if n.name == first_conv)
+    assert inits[kept.input[1]].data_type == TensorProto.FLOAT  # no int8 weights
+    assert producers.get(kept.input[0]) is None or producers[kept.input[0]].op_type != (
+        "DequantizeLinear"
+    )
+    others = [
+        n
+        for n in proto.graph.node
+        if n.op_type == "Conv" and producers.get(n.input[1], n).op_type == "DequantizeLinear"
+    ]
+    assert others  # the rest is still quantised
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert json.loads(meta["monopair.quantization"])["kept_fp32"] == [re.escape(first_conv) + "$"]
+
+
 def _accuracy_report(frames: int, loose_moderate: tuple[float, float]) -> dict:
     def car(ap: float) -> dict:
         return {
@@ -245,6 +270,30 @@ def test_conv_flops_counts_multiply_adds_of_every_conv():
     model = _plain_graph(head=True)
     # 3x3 conv 3->4 on 16x16 plus 1x1 conv 4->2 on 16x16, two FLOPs per multiply-add
     assert conv_flops(model) == 2 * (16 * 16 * 4 * 3 * 9 + 16 * 16 * 2 * 4)
+
+
+def test_conv_flops_sees_through_computed_pads():
+    """EfficientNet's exported 'same' padding computes its pads at run time: static shape
+    inference leaves the conv's output size unknown, which once counted as 0 FLOPs."""
+    w = numpy_helper.from_array(np.ones((4, 3, 3, 3), dtype=np.float32), "w")
+    spatial = numpy_helper.from_array(np.array([0, 0, 1, 1, 0, 0, 1, 1], dtype=np.int64), "spatial")
+    nodes = [
+        helper.make_node("Shape", ["x"], ["shape"]),
+        helper.make_node("Concat", ["shape", "shape"], ["both"], axis=0),
+        helper.make_node("Div", ["both", "both"], ["ones"]),  # known only at run time
+        helper.make_node("Mul", ["ones", "spatial"], ["pads"]),
+        helper.make_node("Pad", ["x", "pads"], ["padded"]),  # (1, 3, 18, 18)
+        helper.make_node("Conv", ["padded", "w"], ["y"], kernel_shape=[3, 3]),  # (1, 4, 16, 16)
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "computed_pads",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 16, 16])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+        [w, spatial],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    assert conv_flops(model) == 2 * 16 * 16 * 4 * 3 * 9
 
 
 def test_summarize_reports_median_and_p99():
