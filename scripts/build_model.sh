@@ -14,9 +14,14 @@ if [ -n "$real" ]; then real_args=(--real "$real"); fi
 # Sigma scales are fitted on one half of val and measured on the other (configs/splits):
 # train frames were fitted by the network, and scales fitted there are over-confident on
 # unseen frames (sigma_z: 76% raw coverage on train, 53% on val after a train-fitted scale).
+# All 1,884 frames of the calibration half: on 400 the choice among the 16 solves was noise
+# (stage 5: the solve best there by +5.7 lost 5.9 on the held-out half).
 .venv/bin/monopair calibrate "$fp32" --data "$data" --train-split configs/splits/val_calib.txt \
-    --val-split configs/splits/val_eval.txt --train-frames 400 --json docs/calibration.json
-$py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8"
+    --val-split configs/splits/val_eval.txt --train-frames 1884 --json docs/calibration.json
+# int8 everywhere but the stem and blocks 0-2 (stride 2-4, frozen ImageNet layers): these
+# cost most of int8's depth error (docs/performance.md, "int8")
+$py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8" \
+    --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-2]/'
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
     --json docs/accuracy.json | tee runs/accuracy_fp32.md
 $py -m bench.accuracy --data "$data" --limit 800 --json runs/fp32_800.json > /dev/null
