@@ -319,12 +319,13 @@ def quantize_int8(
             onnx.save(source, str(graph))
             exclude = final_head_convs(source)
         quant_pre_process(str(graph), str(prepared), skip_symbolic_shape=True)
-        patterns = [re.compile(p) for p in keep_fp32]
-        exclude += [
-            n.name
-            for n in onnx.load(str(prepared)).graph.node
-            if any(p.search(n.name) for p in patterns)
-        ]
+        if keep_fp32:
+            patterns = [re.compile(p) for p in keep_fp32]
+            exclude += [
+                n.name
+                for n in onnx.load(str(prepared)).graph.node
+                if any(p.search(n.name) for p in patterns)
+            ]
         quantize_static(
             str(prepared),
             str(out_path),

@@ -19,7 +19,7 @@ if [ -n "$real" ]; then real_args=(--real "$real"); fi
 .venv/bin/monopair calibrate "$fp32" --data "$data" --train-split configs/splits/val_calib.txt \
     --val-split configs/splits/val_eval.txt --train-frames 1884 --json docs/calibration.json
 # int8 everywhere but the stem and blocks 0-2 (stride 2-4, frozen ImageNet layers): these
-# cost most of int8's depth error (docs/performance.md, "int8")
+# cost most of int8's depth error (docs/performance.md, "The current model's int8")
 $py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8" \
     --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-2]/'
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
