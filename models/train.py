@@ -53,6 +53,9 @@ class TrainConfig:
     # the training frames ``pseudo_repeat`` times each, with 2D targets only (self-training)
     pseudo_labels: str | None = None
     pseudo_repeat: int = 1
+    # more KITTI-layout roots (e.g. the same layouts rendered with another ``monopair synth
+    # --seed``): their ``split`` frames join the training frames with all targets
+    more_data: tuple[str, ...] = ()
 
     @classmethod
     def from_file(cls, path: str | Path) -> TrainConfig:
@@ -62,6 +65,7 @@ class TrainConfig:
         raw["loss_weights"] = LossWeights(**raw.get("loss_weights", {}))
         raw["input_size"] = tuple(raw.get("input_size", (192, 640)))
         raw["lr_drops"] = tuple(raw.get("lr_drops", ()))
+        raw["more_data"] = tuple(raw.get("more_data", ()))
         return cls(**raw)
 
     def layout(self) -> Layout:
@@ -192,6 +196,10 @@ def train(
         # fx of the training camera in input pixels: the reference for focal correction
         "training_focal": float(np.mean([f.P[0, 0] for f in frames])),
     }
+    for root in cfg.more_data:
+        more = load_frames(root, cfg.split, layout, cfg.max_frames, progress)
+        frames += more
+        data_info.setdefault("more_data", []).append({"root": root, "frames": len(more)})
     if cfg.pseudo_labels:
         pseudo = load_frames(cfg.pseudo_labels, "train", layout, None, progress, with_3d=False)
         frames += pseudo * cfg.pseudo_repeat

@@ -99,6 +99,8 @@ def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path
         # the smoke data's own train frames stand in for pseudo-labelled real ones
         "pseudo_labels": str(run.parent / "data"),
         "pseudo_repeat": 2,
+        # and for a second rendering of the same layouts
+        "more_data": [str(run.parent / "data")],
         "loss_weights": {"pair": 3.0},
     }
     (tmp_path / "stage2.json").write_text(json.dumps(config))
@@ -111,9 +113,13 @@ def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path
     assert second["epoch"] == 0  # a fresh schedule, not a resume
     pseudo = second["data"]["pseudo_labels"]
     assert pseudo["repeat"] == 2 and pseudo["frames"] == second["data"]["frames"]
+    assert second["data"]["more_data"] == [
+        {"root": str(run.parent / "data"), "frames": second["data"]["frames"]}
+    ]
     log = (tmp_path / "run2" / "log.csv").read_text().splitlines()
     rows = log[1:]
-    assert len(rows) == 3 * second["data"]["frames"] // config["batch_size"]  # 1 + 2 copies
+    # the data, its second rendering and two pseudo-label copies
+    assert len(rows) == 4 * second["data"]["frames"] // config["batch_size"]
     # the config's loss weights are the ones the total was summed with
     assert second["train_config"]["loss_weights"]["pair"] == 3.0
     for row in csv.DictReader(log):
