@@ -70,6 +70,10 @@ class DecodeConfig:
     # low-score detections (kept for recall) would otherwise pull real objects around.
     pair_score_threshold: float = 0.0
     sigma_scale: SigmaScale = SigmaScale()
+    # score = heatmap peak x exp(-depth_confidence * sigma_z / z): detections ranked by how
+    # sure their depth is, too (0: the heatmap alone, the paper's). ``monopair calibrate``
+    # measures the value and stores it in the model (``monopair.scoring``).
+    depth_confidence: float = 0.0
 
 
 def find_peaks(heatmap: NDArray[np.float32], k: int) -> tuple[NDArray, NDArray]:
@@ -109,8 +113,9 @@ def decode(
         flat = np.asarray(outputs[PEAK_INDICES], dtype=np.int64).reshape(-1)
     else:
         scores, flat = find_peaks(np.asarray(outputs["heatmap"])[0], layout.max_objects)
+    # the depth confidence only lowers scores: peaks under the threshold cannot pass it
     keep = np.isfinite(scores) & (scores >= config.score_threshold)
-    scores, flat = scores[keep][: config.max_detections], flat[keep][: config.max_detections]
+    scores, flat = scores[keep], flat[keep]
     cls, pos = flat // (H * W), flat % (H * W)
     ys, xs = (pos // W).astype(np.float64), (pos % W).astype(np.float64)
     keypoint = np.stack([xs, ys], axis=1)
@@ -123,6 +128,8 @@ def decode(
     rot = _gather(outputs, "orientation", pos)
     sigma_z = _gather(outputs, "sigma_depth", pos)[:, 0] * config.sigma_scale.depth
     sigma_uv = _gather(outputs, "sigma_offset_3d", pos)[:, 0] * config.sigma_scale.offset_3d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scores = scores * np.exp(-config.depth_confidence * sigma_z / depth)
 
     inverse = np.linalg.inv(input_affine)
     scale = float(input_affine[0, 0])
@@ -141,7 +148,8 @@ def decode(
     values = np.column_stack([bbox, center_uv, depth, dims, rot, sigma_z, sigma_uv_px, scores])
     finite = np.all(np.isfinite(values), axis=1) & (depth > geometry.NEAR_PLANE)
     finite &= np.all(dims > 0, axis=1) & (sigma_z > 0) & (sigma_uv_px > 0)
-    sel = np.flatnonzero(finite)
+    sel = np.flatnonzero(finite & (scores >= config.score_threshold))
+    sel = sel[np.argsort(-scores[sel], kind="stable")][: config.max_detections]
 
     center = geometry.backproject(calib.P, center_uv[sel, 0], center_uv[sel, 1], depth[sel])
     alpha = decode_orientation(rot[sel])

@@ -50,6 +50,7 @@ class ModelInfo:
     # parsed once from the metadata at load (``calibration_from_metadata``)
     sigma_scale: SigmaScale = SigmaScale()  # 1 where the model was never calibrated
     refinement: dict = field(default_factory=dict)  # what ``monopair calibrate`` measured
+    scoring: dict = field(default_factory=dict)  # the measured depth confidence of the score
 
     @property
     def variant(self) -> str:
@@ -77,16 +78,27 @@ class ModelInfo:
         paper's) when unmeasured."""
         return self.refinement.get("pair_sigma_factor", 1.0)
 
+    @property
+    def depth_confidence(self) -> float:
+        """``DecodeConfig.depth_confidence`` as ``monopair calibrate`` measured it (0: the
+        heatmap score alone, when unmeasured)."""
+        return float(self.scoring.get("depth_confidence", 0.0))
 
-def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict]:
-    """The sigma scales and the refinement verdict ``monopair calibrate`` stored (defaults
-    when absent); raises ValueError / KeyError / TypeError on malformed entries."""
+
+def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, dict]:
+    """The sigma scales, the refinement verdict and the scoring ``monopair calibrate`` stored
+    (defaults when absent); raises ValueError / KeyError / TypeError on malformed entries."""
     text = meta.get("sigma_scale")
     scale = SigmaScale.from_json(text) if text else SigmaScale()
-    refinement = json.loads(meta.get("refinement", "{}") or "{}")
-    if not isinstance(refinement, dict):
-        raise TypeError(f"refinement must be a JSON object, got {type(refinement).__name__}")
-    return scale, refinement
+    refinement, scoring = (json.loads(meta.get(k, "{}") or "{}") for k in ("refinement", "scoring"))
+    for key, value in (("refinement", refinement), ("scoring", scoring)):
+        if not isinstance(value, dict):
+            raise TypeError(f"{key} must be a JSON object, got {type(value).__name__}")
+    confidence = scoring.get("depth_confidence", 0.0)
+    number = isinstance(confidence, int | float) and not isinstance(confidence, bool)
+    if not number or not 0 <= confidence < float("inf"):
+        raise ValueError(f"scoring.depth_confidence must be a number >= 0, got {confidence!r}")
+    return scale, refinement, scoring
 
 
 def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
@@ -138,7 +150,7 @@ class OnnxModel:
         except LayoutMismatch as exc:
             raise ModelError(f"{path}: {exc}") from exc
         try:
-            sigma_scale, refinement = calibration_from_metadata(meta)
+            sigma_scale, refinement, scoring = calibration_from_metadata(meta)
         except (ValueError, KeyError, TypeError) as exc:
             raise ModelError(f"{path}: bad calibration metadata: {exc}") from exc
         if meta.get("layout_hash") != layout.hash:
@@ -155,7 +167,7 @@ class OnnxModel:
         self.input_name = self.session.get_inputs()[0].name
         self.layout = layout
         self.info = ModelInfo(
-            str(path), layout, meta, _sha256(path), self.outputs, sigma_scale, refinement
+            str(path), layout, meta, _sha256(path), self.outputs, sigma_scale, refinement, scoring
         )
 
     def run(self, batch: NDArray[np.uint8]) -> dict[str, NDArray]:
@@ -191,6 +203,8 @@ def describe(info: ModelInfo) -> dict:
         "refine_default": info.refine_default,
         "refinement": info.refinement,
         "sigma_scale": json.loads(info.sigma_scale.to_json()),
+        "scoring": info.scoring,
+        "depth_confidence": info.depth_confidence,
         "version": info.metadata.get("version", ""),
         "network": json.loads(info.metadata.get("network", "{}") or "{}"),
         "training_data": json.loads(info.metadata.get("training_data", "{}") or "{}"),

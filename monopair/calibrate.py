@@ -1,5 +1,6 @@
 """``monopair calibrate MODEL.onnx --data ROOT``: calibrate the uncertainties and decide the
-refinement default, measured, and record both in the model's ONNX metadata.
+refinement default and the score's depth confidence, measured, and record them in the model's
+ONNX metadata.
 
 1. On calibration frames (``--train-split``; ``scripts/build_model.sh`` uses one half of
    val, ``configs/splits/val_calib.txt``, and measures on the other: the network has fitted
@@ -15,6 +16,12 @@ refinement default, measured, and record both in the model's ONNX metadata.
    it raised the sum of the moderate and hard BEV/3D @0.5/0.7 cells; every cell's change is
    recorded.
 
+Then the score's depth confidence is chosen on the calibration frames: the detector's score
+becomes the heatmap peak x exp(-c sigma_z / z) (``DecodeConfig.depth_confidence``), so that
+detections whose depth the network is unsure of rank lower; c is the candidate of
+``DEPTH_CONFIDENCES`` (0: the heatmap alone) with the largest moderate+hard Car AP there
+(BEV/3D and 2D, refinement off), and its change against 0 is measured on the val frames.
+
 Before steps 2-3 the solve is chosen on the calibration frames: each ``solver.Weighting``
 (the paper's 1/sigma, inverse variance) times each discount of sigma^k in the solve
 (``PAIR_SIGMA_FACTORS`` on all three axes of k^v, or with its y axis left out; the pair
@@ -24,7 +31,8 @@ the largest gain there, and the refinement uses it; steps 2-3 are measured with 
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
 (``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z], "delta": {...},
-"frames": N, ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
+"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "delta": {...},
+...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
 (train extra) to rewrite the file.
 """
 
@@ -218,22 +226,72 @@ def evaluate_val(
     return evaluate_kitti(gt, preds, val.frames)
 
 
-def refinement_verdict(reports: dict, frames: int) -> dict:
-    """Per-class, per-cell AP changes (on - off) and the default they imply (Car, the sum of
-    the moderate and hard BEV/3D @0.5/0.7 cells)."""
+def ap_change(before: dict, after: dict) -> tuple[dict[str, dict[str, list[float]]], float]:
+    """Per-class, per-cell AP changes (after - before) of the BEV/3D @0.5/0.7 cells, and their
+    Car moderate + hard sum (the criterion of every choice here)."""
     delta: dict[str, dict[str, list[float]]] = {}
-    for cls in reports["off"]:
+    for cls in before:
         delta[cls] = {}
         for setting, metric in CELLS:
             iou = OVERLAPS[setting][cls][1 if metric == "bev" else 2]  # (bbox, bev, 3d)
-            off = reports["off"][cls][setting][metric]["AP40"]
-            on = reports["on"][cls][setting][metric]["AP40"]
+            was, now = before[cls][setting][metric]["AP40"], after[cls][setting][metric]["AP40"]
             delta[cls][f"{metric}@{iou:g}"] = [
-                round(b - a, 3) for a, b in zip(off, on, strict=True)
+                round(b - a, 3) for a, b in zip(was, now, strict=True)
             ]
-    car_gain = sum(sum(v[1:]) for v in delta["Car"].values())
-    return {"default": bool(car_gain > 0), "car_gain_sum": round(car_gain, 3), "delta": delta,
+    return delta, round(sum(sum(v[1:]) for v in delta["Car"].values()), 3)
+
+
+def refinement_verdict(reports: dict, frames: int) -> dict:
+    """Per-class, per-cell AP changes (on - off) and the default they imply (Car, the sum of
+    the moderate and hard BEV/3D @0.5/0.7 cells)."""
+    delta, car_gain = ap_change(reports["off"], reports["on"])
+    return {"default": bool(car_gain > 0), "car_gain_sum": car_gain, "delta": delta,
             "frames": frames}  # fmt: skip
+
+
+# candidates for DecodeConfig.depth_confidence (0: the heatmap score alone, the paper's)
+DEPTH_CONFIDENCES = (0.0, 5.0, 10.0, 20.0, 40.0)
+
+
+def set_depth_confidence(detector: Detector, value: float) -> None:
+    detector.model.info.scoring = {"depth_confidence": value}
+
+
+def choose_depth_confidence(
+    train: Frames, options: PipelineOptions, scale: SigmaScale
+) -> tuple[float, dict[str, float]]:
+    """The depth confidence of the score (``DecodeConfig``) that ranks the detections of the
+    calibration frames best (the largest sum of the moderate+hard Car BEV/3D @0.5/0.7 and, as
+    the score ranks the 2D boxes too, 2D@0.7 cells, refinement off), left in force; also every
+    candidate's sum."""
+    set_scale(train.detector, scale)
+    sums = {}
+    for value in DEPTH_CONFIDENCES:
+        set_depth_confidence(train.detector, value)
+        report = evaluate_val(train, options, refine=False)
+        cells = (*CELLS, ("strict", "bbox"))
+        sums[value] = sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in cells)
+    best = max(sums, key=lambda value: sums[value])  # ties: the first, the heatmap alone
+    set_depth_confidence(train.detector, best)
+    return best, {f"{value:g}": round(total, 3) for value, total in sums.items()}
+
+
+def scoring_record(
+    val: Frames, options: PipelineOptions, chosen: float, sums: dict
+) -> tuple[dict, dict]:
+    """``monopair.scoring``: the chosen depth confidence, the sums it was chosen by, and its
+    AP change on the held-out frames against the heatmap score alone (BEV/3D cells, plus Car
+    2D@0.7); and the held-out report with it (refinement off). Leaves ``chosen`` in force."""
+    set_depth_confidence(val.detector, 0.0)
+    plain = evaluate_val(val, options, refine=False)
+    set_depth_confidence(val.detector, chosen)
+    ranked = evaluate_val(val, options, refine=False)
+    delta, car_gain = ap_change(plain, ranked)
+    was, now = (r["Car"]["strict"]["bbox"]["AP40"] for r in (plain, ranked))
+    delta["Car"]["bbox@0.7"] = [round(b - a, 3) for a, b in zip(was, now, strict=True)]
+    record = {"depth_confidence": chosen, "car_sum_by_value_on_calibration_frames": sums,
+              "delta": delta, "car_gain_sum": car_gain, "frames": len(val.frames)}  # fmt: skip
+    return record, ranked
 
 
 def write_metadata(path: Path, out: Path, entries: dict[str, str]) -> None:
@@ -341,9 +399,11 @@ def main(args: argparse.Namespace) -> int:
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
+    set_depth_confidence(detector, 0.0)  # the sigmas are fitted on the heatmap's ranking
     base, raw = fit_scales(train, options)
+    confidence, sums = choose_depth_confidence(train, options, base)  # left in force
     solve, gains = choose_solve(train, options, base)  # leaves ``base`` in force
-    report_off = evaluate_val(val, options, refine=False)
+    scoring, report_off = scoring_record(val, options, confidence, sums)
     run = run_solve(train, val, options, solve, base, report_off)
     scale, ratios = run.scale, run.ratios
     verdict = run.verdict | {
@@ -362,9 +422,15 @@ def main(args: argparse.Namespace) -> int:
         f"{METADATA_PREFIX}sigma_scale": scale.to_json(),
         f"{METADATA_PREFIX}refinement": json.dumps(verdict, sort_keys=True),
         f"{METADATA_PREFIX}calibration": json.dumps(calibration, sort_keys=True),
+        f"{METADATA_PREFIX}scoring": json.dumps(scoring, sort_keys=True),
     }
     write_metadata(model, Path(args.out or model), entries)
     print(f"sigma scales: {scale.to_json()}")
+    print(
+        f"score depth confidence: {confidence:g} (Car moderate+hard sum on the calibration "
+        f"frames by value: {sums}; on val against none: {scoring['car_gain_sum']:+.2f}, "
+        f"2D@0.7 {scoring['delta']['Car']['bbox@0.7']})"
+    )
     print("coverage on val (1 / 2 / 3 sigma):")
     for name, c in calibration["coverage_val"].items():
         shares = " / ".join("-" if c[k] is None else f"{c[k]:.3f}" for k in SHARES)
@@ -376,5 +442,6 @@ def main(args: argparse.Namespace) -> int:
     )
     if args.json:
         Path(args.json).write_text(json.dumps({"sigma_scale": json.loads(scale.to_json()),
-                                               "refinement": verdict} | calibration, indent=1))  # fmt: skip
+                                               "scoring": scoring, "refinement": verdict}
+                                              | calibration, indent=1))  # fmt: skip
     return 0

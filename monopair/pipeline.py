@@ -129,6 +129,7 @@ class Detector:
             training_focal=self.model.info.training_focal,
             pair_score_threshold=options.pair_score_threshold,
             sigma_scale=scale,
+            depth_confidence=self.model.info.depth_confidence,
         )
         detections, pairs = decode(outputs, self.layout, calib, affine, image_size, config)
         detections = with_location_sigma(detections, calib)

@@ -130,7 +130,9 @@ class DetectionOut(_Strict):
     dimensions: Dimensions
     location: list[float] = Field(description="KITTI bottom centre x, y, z (m, camera frame)")
     rotation_y: float
-    score: float
+    score: float = Field(
+        description="heatmap peak x exp(-c sigma_z / z), c: GET /v1/model depth_confidence"
+    )
     uncertainty: Uncertainty
     refined: bool = Field(description="moved by the pair-graph solve")
 

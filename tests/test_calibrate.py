@@ -136,6 +136,41 @@ def test_the_refinement_solves_as_the_model_records(tmp_path):
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_the_score_uses_the_depth_confidence_the_model_records(tmp_path):
+    pytest.importorskip("onnx")
+    from models.runtime import METADATA_PREFIX, ModelError, describe
+    from monopair.calibrate import write_metadata
+    from monopair.pipeline import Detector, PipelineOptions
+
+    def model_with(scoring: dict):
+        out = tmp_path / "m.onnx"
+        write_metadata(DEFAULT_MODEL, out, {f"{METADATA_PREFIX}scoring": json.dumps(scoring)})
+        return out
+
+    image = np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8)
+    camera = Calibration(
+        np.array([[721.5, 0.0, 609.6, 44.9], [0.0, 721.5, 172.9, 0.2], [0.0, 0.0, 1.0, 0.003]])
+    )
+    detector = Detector(model_with({"depth_confidence": 0.0}))
+    # every peak kept, so both rankings see the same detections
+    options = PipelineOptions(score_threshold=0.0, refine=False, max_detections=64)
+    outputs, affine = detector.infer(image)
+    plain = detector.postprocess(outputs, affine, (1242, 375), camera, options).detections
+    ranked_model = Detector(model_with({"depth_confidence": 10.0}))
+    assert ranked_model.model.info.depth_confidence == 10.0
+    assert describe(ranked_model.model.info)["depth_confidence"] == 10.0
+    ranked = ranked_model.postprocess(outputs, affine, (1242, 375), camera, options).detections
+    assert len(ranked) == len(plain) > 0
+    expected = np.sort(plain.score * np.exp(-10.0 * plain.sigma_depth / plain.depth))[::-1]
+    assert ranked.score == pytest.approx(expected)
+    for bad in (-1.0, "x", None, True, float("inf")):
+        with pytest.raises(ModelError, match="bad calibration metadata.*depth_confidence"):
+            Detector(model_with({"depth_confidence": bad}))
+    with pytest.raises(ModelError, match="scoring must be a JSON object"):
+        Detector(model_with([1]))  # type: ignore[arg-type]
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
 def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
     from kitti.dataset import KittiDataset
     from monopair.calibrate import Frames, Solve, evaluate_val, fit_scales, run_solve, set_scale
@@ -156,3 +191,26 @@ def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
     assert detector.model.info.sigma_scale == run.scale
     assert detector.refine_options.weighting is Weighting.PAPER
     assert detector.refine_options.pair_sigma_factor == (2.0, 2.0, 2.0)
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
+    pytest.importorskip("onnx")
+    from monopair.calibrate import DEPTH_CONFIDENCES
+    from monopair.cli import main
+    from monopair.pipeline import Detector
+
+    root = tmp_path / "d"
+    assert main(["synth", str(root), "--frames", "6", "--seed", "3", "--workers", "1"]) == 0
+    out, report = tmp_path / "calibrated.onnx", tmp_path / "calibration.json"
+    args = ["calibrate", str(DEFAULT_MODEL), "--data", str(root), "--out", str(out)]
+    assert main([*args, "--train-frames", "3", "--json", str(report)]) == 0
+    scoring = json.loads(report.read_text())["scoring"]
+    sums = scoring["car_sum_by_value_on_calibration_frames"]
+    assert set(sums) == {f"{value:g}" for value in DEPTH_CONFIDENCES}
+    # the best sum wins; ties go to the first candidate (the heatmap score alone)
+    best = next(value for value in DEPTH_CONFIDENCES if sums[f"{value:g}"] == max(sums.values()))
+    assert scoring["depth_confidence"] == best
+    assert set(scoring["delta"]["Car"]) == {"bev@0.5", "3d@0.5", "bev@0.7", "3d@0.7", "bbox@0.7"}
+    info = Detector(out).model.info
+    assert info.depth_confidence == best and info.scoring == scoring

@@ -1,5 +1,7 @@
 """The library pipeline and `monopair detect` on the committed default model."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -55,6 +57,27 @@ def test_depth_near_zero_and_duplicate_centres():
         out, LAYOUT, Calibration(P), AFFINE, (1242, 375), DecodeConfig(score_threshold=0.5)
     )
     assert len(dets) == 2 and len(pairs) == 0
+
+
+def test_depth_confidence_ranks_sure_depths_first_and_thresholds_the_final_score():
+    out = with_peaks(dense_outputs(), [(0, 20, 40), (0, 20, 80), (0, 30, 120)])
+    out["heatmap"][0, 0, 20, 40] = 0.95  # the best heatmap peak, with the least sure depth
+    out["sigma_depth"][0, 0, 20, 40] = 2.0  # sigma_z / z = 0.2; the others 0.1
+    calib = Calibration(P)
+    plain, _ = decode(out, LAYOUT, calib, AFFINE, (1242, 375))
+    assert plain.score.tolist() == pytest.approx([0.95, 0.9, 0.9])
+    config = DecodeConfig(score_threshold=0.3, depth_confidence=5.0)
+    ranked, _ = decode(out, LAYOUT, calib, AFFINE, (1242, 375), config)
+    # score = peak x exp(-5 sigma_z / z), in descending order
+    assert ranked.score.tolist() == pytest.approx([0.9 * np.exp(-0.5)] * 2 + [0.95 * np.exp(-1.0)])
+    assert ranked.depth.tolist() == pytest.approx([10.0, 10.0, 10.0])
+    assert np.all(ranked.bbox[:2, 0] > ranked.bbox[2, 0])  # the peak at x=40 went last
+    # the threshold applies to the final score, and max_detections keeps the best of those
+    strict = DecodeConfig(score_threshold=0.5, depth_confidence=5.0, max_detections=1)
+    best, _ = decode(out, LAYOUT, calib, AFFINE, (1242, 375), strict)
+    assert best.score.tolist() == pytest.approx([0.9 * np.exp(-0.5)])
+    none, _ = decode(out, LAYOUT, calib, AFFINE, (1242, 375), replace(strict, score_threshold=0.6))
+    assert len(none) == 0
 
 
 @pytest.fixture(scope="module")
