@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     print(ped_cyc(report_off, report_on))
     real = None
     if args.real:
-        default = PipelineOptions().score_threshold
+        default = detector.score_threshold(PipelineOptions())
         real = real_report(Path(args.real), detector, args.score_threshold, default)
         print(f"\n## Rendered {args.split} beside real photographs (Car AP40 moderate)\n")
         print(real_table(report_off, report_on, real))

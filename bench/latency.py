@@ -643,7 +643,9 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         {k: v for k, v in o.items() if k not in (PEAK_SCORES, PEAK_INDICES)} for o in outputs
     ]
     config = DecodeConfig(
-        score_threshold=args.score_threshold, training_focal=detector.model.info.training_focal
+        score_threshold=detector.score_threshold(PipelineOptions(args.score_threshold)),
+        training_focal=detector.model.info.training_focal,
+        depth_confidence=detector.model.info.depth_confidence,
     )
 
     def head_decode(k: int, outs: list[dict[str, NDArray]]) -> tuple[Detections, PairConstraints]:
@@ -902,7 +904,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--checkpoint", default=str(DEFAULT_CHECKPOINT), help="weights for PyTorch eager"
     )
-    parser.add_argument("--score-threshold", type=float, default=0.3)
+    parser.add_argument(
+        "--score-threshold", type=float, default=None, help="default: the model's recommendation"
+    )
     parser.add_argument("--http-requests", type=int, default=100)
     parser.add_argument("--no-http", action="store_true")
     parser.add_argument("--no-torch", action="store_true")

@@ -21,6 +21,8 @@ from .types import Calibration, Detections, PairConstraints, sigma_per_axis
 
 PEAK_SCORES = "peak_scores"
 PEAK_INDICES = "peak_indices"
+# the score threshold of models that record none (``ModelInfo.score_threshold``)
+DEFAULT_SCORE_THRESHOLD = 0.3
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,7 @@ class SigmaScale:
 
 @dataclass(frozen=True)
 class DecodeConfig:
-    score_threshold: float = 0.3
+    score_threshold: float = DEFAULT_SCORE_THRESHOLD
     max_detections: int = 50
     # Scale predicted depth by fx_caller / fx_train when the caller's camera has another focal
     # length than the training camera (objects of the same size look fx-proportionally big).

@@ -13,7 +13,7 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
-from .decode import SigmaScale
+from .decode import DEFAULT_SCORE_THRESHOLD, SigmaScale
 from .layout import Layout, LayoutMismatch, check_compatible
 
 METADATA_PREFIX = "monopair."
@@ -84,6 +84,12 @@ class ModelInfo:
         heatmap score alone, when unmeasured)."""
         return float(self.scoring.get("depth_confidence", 0.0))
 
+    @property
+    def score_threshold(self) -> float:
+        """The score threshold ``monopair calibrate`` recommends for this model's scores
+        (``DEFAULT_SCORE_THRESHOLD`` when unmeasured)."""
+        return float(self.scoring.get("score_threshold", DEFAULT_SCORE_THRESHOLD))
+
 
 def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, dict]:
     """The sigma scales, the refinement verdict and the scoring ``monopair calibrate`` stored
@@ -94,10 +100,13 @@ def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, d
     for key, value in (("refinement", refinement), ("scoring", scoring)):
         if not isinstance(value, dict):
             raise TypeError(f"{key} must be a JSON object, got {type(value).__name__}")
-    confidence = scoring.get("depth_confidence", 0.0)
-    number = isinstance(confidence, int | float) and not isinstance(confidence, bool)
-    if not number or not 0 <= confidence < float("inf"):
-        raise ValueError(f"scoring.depth_confidence must be a number >= 0, got {confidence!r}")
+    for key, upper in (("depth_confidence", float("inf")), ("score_threshold", 1.0)):
+        value = scoring.get(key, 0.0)
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not number or not 0 <= value <= upper or value == float("inf"):
+            raise ValueError(
+                f"scoring.{key} must be a finite number in [0, {upper:g}], got {value!r}"
+            )
     return scale, refinement, scoring
 
 
@@ -205,6 +214,7 @@ def describe(info: ModelInfo) -> dict:
         "sigma_scale": json.loads(info.sigma_scale.to_json()),
         "scoring": info.scoring,
         "depth_confidence": info.depth_confidence,
+        "score_threshold": info.score_threshold,
         "version": info.metadata.get("version", ""),
         "network": json.loads(info.metadata.get("network", "{}") or "{}"),
         "training_data": json.loads(info.metadata.get("training_data", "{}") or "{}"),

@@ -21,6 +21,9 @@ becomes the heatmap peak x exp(-c sigma_z / z) (``DecodeConfig.depth_confidence`
 detections whose depth the network is unsure of rank lower; c is the candidate of
 ``DEPTH_CONFIDENCES`` (0: the heatmap alone) with the largest moderate+hard Car AP there
 (BEV/3D and 2D, refinement off), and its change against 0 is measured on the val frames.
+The score threshold recommended to the service is the one that keeps the Car recall that a
+heatmap threshold of 0.3 had on the calibration frames (the depth confidence lowers every
+score, so 0.3 would now find fewer cars).
 
 Before steps 2-3 the solve is chosen on the calibration frames: each ``solver.Weighting``
 (the paper's 1/sigma, inverse variance) times each discount of sigma^k in the solve
@@ -31,8 +34,8 @@ the largest gain there, and the refinement uses it; steps 2-3 are measured with 
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
 (``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z], "delta": {...},
-"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "delta": {...},
-...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
+"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "score_threshold": t,
+"delta": {...}, ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
 (train extra) to rewrite the file.
 """
 
@@ -276,6 +279,42 @@ def choose_depth_confidence(
     return best, {f"{value:g}": round(total, 3) for value, total in sums.items()}
 
 
+# the heatmap score threshold the service used before the depth confidence (CenterNet's 0.3):
+# the recommended threshold keeps its Car recall on the calibration frames
+HEATMAP_THRESHOLD = 0.3
+
+
+def matched_car_scores(frames: Frames, options: PipelineOptions) -> NDArray:
+    """Scores of the Car detections matched to a label (refinement off); the labels found at
+    threshold t are the scores >= t (greedy matching in score order keeps its matches when
+    lower-scoring detections are dropped)."""
+    classes = frames.detector.classes
+    car = classes.index("Car")
+    scores: list[float] = []
+    for frame, result, _ in frames.results(replace(options, refine=False)):
+        det = result.detections
+        gi = match(det, frames.ds.label(frame), classes)
+        scores += det.score[(gi >= 0) & (det.cls == car)].tolist()
+    return np.sort(np.asarray(scores))[::-1]
+
+
+def recommended_threshold(train: Frames, options: PipelineOptions, chosen: float) -> dict:
+    """The score threshold that keeps the Car recall heatmap >= ``HEATMAP_THRESHOLD`` had on
+    the calibration frames, under the depth confidence ``chosen`` (rounded down to 0.01, at
+    least ``options.score_threshold``); leaves ``chosen`` in force."""
+    set_depth_confidence(train.detector, 0.0)
+    kept = int(np.sum(matched_car_scores(train, options) >= HEATMAP_THRESHOLD))
+    set_depth_confidence(train.detector, chosen)
+    scores = matched_car_scores(train, options)
+    floor = float(options.score_threshold or 0.0)
+    threshold = (
+        HEATMAP_THRESHOLD if kept == 0 or not len(scores) else scores[min(kept, len(scores)) - 1]
+    )
+    threshold = max(floor, np.floor(threshold * 100) / 100)
+    return {"score_threshold": float(threshold), "cars_found_at_heatmap_threshold": kept,
+            "heatmap_threshold": HEATMAP_THRESHOLD}  # fmt: skip
+
+
 def scoring_record(
     val: Frames, options: PipelineOptions, chosen: float, sums: dict
 ) -> tuple[dict, dict]:
@@ -402,8 +441,10 @@ def main(args: argparse.Namespace) -> int:
     set_depth_confidence(detector, 0.0)  # the sigmas are fitted on the heatmap's ranking
     base, raw = fit_scales(train, options)
     confidence, sums = choose_depth_confidence(train, options, base)  # left in force
+    threshold = recommended_threshold(train, options, confidence)
     solve, gains = choose_solve(train, options, base)  # leaves ``base`` in force
     scoring, report_off = scoring_record(val, options, confidence, sums)
+    scoring |= threshold
     run = run_solve(train, val, options, solve, base, report_off)
     scale, ratios = run.scale, run.ratios
     verdict = run.verdict | {
@@ -430,6 +471,11 @@ def main(args: argparse.Namespace) -> int:
         f"score depth confidence: {confidence:g} (Car moderate+hard sum on the calibration "
         f"frames by value: {sums}; on val against none: {scoring['car_gain_sum']:+.2f}, "
         f"2D@0.7 {scoring['delta']['Car']['bbox@0.7']})"
+    )
+    print(
+        f"recommended score threshold: {scoring['score_threshold']:g} (keeps the "
+        f"{threshold['cars_found_at_heatmap_threshold']} cars the heatmap found at "
+        f"{HEATMAP_THRESHOLD:g} on the calibration frames)"
     )
     print("coverage on val (1 / 2 / 3 sigma):")
     for name, c in calibration["coverage_val"].items():

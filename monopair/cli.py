@@ -100,7 +100,9 @@ def _detect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="directory for NNNNNN.txt / .json, or the --video MP4")
     p.add_argument("--format", choices=("kitti", "json"), default="kitti")
     p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
-    p.add_argument("--score-threshold", type=float, default=0.3)
+    p.add_argument(
+        "--score-threshold", type=float, default=None, help="default: the model's recommendation"
+    )
     refine = p.add_mutually_exclusive_group()
     refine.add_argument("--no-refine", action="store_true", help="skip the pair-graph refinement")
     refine.add_argument(
@@ -197,7 +199,9 @@ def _gallery(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--count", type=int, default=6, help="frames to pick from the split")
     p.add_argument("--frames", default=None, help="comma-separated frame ids instead")
     p.add_argument("--model", default=None, help="ONNX model (default: the embedded one)")
-    p.add_argument("--score-threshold", type=float, default=0.3)
+    p.add_argument(
+        "--score-threshold", type=float, default=None, help="default: the model's recommendation"
+    )
     p.add_argument("--out", default="docs/img/gallery", help="image directory")
     p.add_argument("--doc", default="docs/gallery.md", help="markdown file to write")
     p.add_argument("--max-width", type=int, default=2400, help="px, each side-by-side image")

@@ -28,7 +28,8 @@ from solver.uncertainty import location_sigma
 
 @dataclass(frozen=True)
 class PipelineOptions:
-    score_threshold: float = 0.3
+    # None: the model's recommendation (ModelInfo.score_threshold, measured by calibrate)
+    score_threshold: float | None = None
     # None: the model's measured recommendation (ModelInfo.refine_default); True/False forces
     refine: bool | None = None
     max_detections: int = 50
@@ -104,6 +105,12 @@ class Detector:
         _lap(timings, "inference", tic)
         return outputs, affine
 
+    def score_threshold(self, options: PipelineOptions) -> float:
+        """The score threshold ``options`` get (None: the model's recommendation)."""
+        if options.score_threshold is None:
+            return self.model.info.score_threshold
+        return options.score_threshold
+
     def refines(self, options: PipelineOptions) -> bool:
         """Whether ``options`` get the pair refinement (None: the model's recommendation)."""
         if self.model.info.variant != "monopair":
@@ -123,7 +130,7 @@ class Detector:
         tic = time.perf_counter()
         scale = self.model.info.sigma_scale
         config = DecodeConfig(
-            score_threshold=options.score_threshold,
+            score_threshold=self.score_threshold(options),
             max_detections=options.max_detections,
             focal_correction=options.focal_correction,
             training_focal=self.model.info.training_focal,

@@ -59,8 +59,12 @@ class IntrinsicsFields(_Strict):
 
 
 class OptionFields(_Strict):
-    score_threshold: float = Field(
-        default=0.3, ge=0.0, le=1.0, description="minimum detection score"
+    score_threshold: float | None = Field(
+        default=None,
+        ge=0.0,
+        le=1.0,
+        description="minimum detection score; unset: the model's recommended threshold "
+        "(GET /v1/model: score_threshold)",
     )
     refine: bool | None = Field(
         default=None,

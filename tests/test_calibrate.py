@@ -166,6 +166,17 @@ def test_the_score_uses_the_depth_confidence_the_model_records(tmp_path):
     for bad in (-1.0, "x", None, True, float("inf")):
         with pytest.raises(ModelError, match="bad calibration metadata.*depth_confidence"):
             Detector(model_with({"depth_confidence": bad}))
+    # the recommended threshold is the default of every request that gives none
+    assert detector.score_threshold(PipelineOptions()) == 0.3  # unmeasured: the old default
+    recommending = Detector(model_with({"depth_confidence": 10.0, "score_threshold": 0.17}))
+    assert recommending.score_threshold(PipelineOptions()) == 0.17
+    assert recommending.score_threshold(PipelineOptions(score_threshold=0.5)) == 0.5
+    shown = recommending.postprocess(outputs, affine, (1242, 375), camera, PipelineOptions())
+    assert np.all(shown.detections.score >= 0.17)
+    assert len(shown.detections) == np.sum(ranked.score >= 0.17)
+    for bad in (-0.1, 1.5, "0.2", float("nan")):
+        with pytest.raises(ModelError, match="bad calibration metadata.*score_threshold"):
+            Detector(model_with({"score_threshold": bad}))
     with pytest.raises(ModelError, match="scoring must be a JSON object"):
         Detector(model_with([1]))  # type: ignore[arg-type]
 
@@ -212,5 +223,30 @@ def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
     best = next(value for value in DEPTH_CONFIDENCES if sums[f"{value:g}"] == max(sums.values()))
     assert scoring["depth_confidence"] == best
     assert set(scoring["delta"]["Car"]) == {"bev@0.5", "3d@0.5", "bev@0.7", "3d@0.7", "bbox@0.7"}
+    # the recommended threshold: never under calibrate's own (0.1), recorded with its rule
+    assert 0.1 <= scoring["score_threshold"] <= 1.0 and scoring["heatmap_threshold"] == 0.3
     info = Detector(out).model.info
     assert info.depth_confidence == best and info.scoring == scoring
+    assert info.score_threshold == scoring["score_threshold"]
+
+
+def test_recommended_threshold_keeps_the_cars_the_heatmap_found(monkeypatch):
+    from types import SimpleNamespace
+
+    import monopair.calibrate as calibrate
+    from monopair.pipeline import PipelineOptions
+
+    info = SimpleNamespace(scoring={})
+    frames = SimpleNamespace(detector=SimpleNamespace(model=SimpleNamespace(info=info)))
+
+    def matched(frames, options):  # Car scores matched to labels, by depth confidence
+        ranked = frames.detector.model.info.scoring["depth_confidence"] > 0
+        return np.array([0.6, 0.3, 0.228, 0.15, 0.1] if ranked else [0.9, 0.5, 0.35, 0.2])
+
+    monkeypatch.setattr(calibrate, "matched_car_scores", matched)
+    found = calibrate.recommended_threshold(frames, PipelineOptions(score_threshold=0.1), 10.0)
+    # three cars at heatmap >= 0.3; the third best ranked score, rounded down
+    assert found["cars_found_at_heatmap_threshold"] == 3 and found["score_threshold"] == 0.22
+    assert info.scoring == {"depth_confidence": 10.0}  # the chosen confidence stays in force
+    floor = calibrate.recommended_threshold(frames, PipelineOptions(score_threshold=0.25), 10.0)
+    assert floor["score_threshold"] == 0.25  # never under the threshold calibrate decoded at

@@ -501,6 +501,19 @@ def test_model_metadata(client: httpx.Client, library: Detector, model_path: Pat
     }
     assert [b["name"] for b in meta["branches"]] == [b.name for b in library.layout.branches]
     assert meta["runtime"]["workers"] * meta["runtime"]["intra_op_threads"] <= service_cpus()
+    info = library.model.info
+    assert meta["score_threshold"] == info.score_threshold
+    assert meta["depth_confidence"] == info.depth_confidence
+
+
+def test_unset_score_threshold_is_the_models_recommendation(
+    client: httpx.Client, library: Detector, frame_png: bytes
+) -> None:
+    body = post_detect(client, frame_png, PINHOLE).json()
+    threshold = library.model.info.score_threshold
+    assert all(d["score"] >= threshold for d in body["detections"])
+    K = "721.5377 0 609.5593 0 721.5377 172.854 0 0 1"  # = PINHOLE
+    assert comparable(body) == library_dict(library, frame_png, K)
 
 
 def test_metrics_stage_histograms_move(client: httpx.Client, frame_png: bytes) -> None:

@@ -150,7 +150,7 @@ def render_frame(
     frame: str,
     out_path: Path,
     doc_dir: Path,
-    score_threshold: float,
+    score_threshold: float | None,
     max_width: int,
     jpeg_quality: int,
 ) -> FrameEntry:
@@ -259,7 +259,7 @@ def _sha256(path: Path) -> str:
 def main(args: argparse.Namespace) -> int:
     """Handler of ``monopair gallery``."""
     from models.runtime import DEFAULT_MODEL, RuntimeOptions
-    from monopair.pipeline import Detector
+    from monopair.pipeline import Detector, PipelineOptions
 
     data = Path(args.data) if args.data else default_data_root()
     if not (data / "training" / "image_2").is_dir():
@@ -300,7 +300,7 @@ def main(args: argparse.Namespace) -> int:
     info = detector.model.info
     model_line = (
         f"`{model_path.name}` (sha256 {_sha256(model_path)[:12]}, variant {info.variant}, "
-        f"score threshold {args.score_threshold})"
+        f"score threshold {detector.score_threshold(PipelineOptions(args.score_threshold)):g})"
     )
     data_line = f"`{data.name}`, split `{args.split}`"
     command = "monopair gallery" + (f" --data {args.data}" if args.data else "")
