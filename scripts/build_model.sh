@@ -18,10 +18,11 @@ if [ -n "$real" ]; then real_args=(--real "$real"); fi
 # (stage 5: the solve best there by +5.7 lost 5.9 on the held-out half).
 .venv/bin/monopair calibrate "$fp32" --data "$data" --train-split configs/splits/val_calib.txt \
     --val-split configs/splits/val_eval.txt --train-frames 1884 --json docs/calibration.json
-# int8 everywhere but the stem and blocks 0-2 (stride 2-4, frozen ImageNet layers): these
-# cost most of int8's depth error (docs/performance.md, "The current model's int8")
+# int8 everywhere but the stem and blocks 0-4 (strides 2-8): blocks 0-2 (the frozen ImageNet
+# layers) cost most of int8's depth error (docs/performance.md, "The current model's int8");
+# with only those fp32, stage 7 lost 1.04 3D@0.5 (refinement off), with 0-4 fp32 none
 $py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8" \
-    --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-2]/'
+    --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-4]/'
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
     --json docs/accuracy.json | tee runs/accuracy_fp32.md
 $py -m bench.accuracy --data "$data" --limit 800 --json runs/fp32_800.json > /dev/null
