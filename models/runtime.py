@@ -4,6 +4,7 @@ code's layout (refusing a mismatch, naming it), and run one image."""
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -103,7 +104,7 @@ def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, d
     for key, upper in (("depth_confidence", float("inf")), ("score_threshold", 1.0)):
         value = scoring.get(key, 0.0)
         number = isinstance(value, int | float) and not isinstance(value, bool)
-        if not number or not 0 <= value <= upper or value == float("inf"):
+        if not number or not (math.isfinite(value) and 0 <= value <= upper):
             raise ValueError(
                 f"scoring.{key} must be a finite number in [0, {upper:g}], got {value!r}"
             )

@@ -268,11 +268,11 @@ def choose_depth_confidence(
     the score ranks the 2D boxes too, 2D@0.7 cells, refinement off), left in force; also every
     candidate's sum."""
     set_scale(train.detector, scale)
+    cells = (*CELLS, ("strict", "bbox"))
     sums = {}
     for value in DEPTH_CONFIDENCES:
         set_depth_confidence(train.detector, value)
         report = evaluate_val(train, options, refine=False)
-        cells = (*CELLS, ("strict", "bbox"))
         sums[value] = sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in cells)
     best = max(sums, key=lambda value: sums[value])  # ties: the first, the heatmap alone
     set_depth_confidence(train.detector, best)
