@@ -51,7 +51,7 @@ import onnx
 from numpy.typing import NDArray
 
 from kitti.dataset import KittiDataset
-from models.decode import PEAK_INDICES, PEAK_SCORES, DecodeConfig, decode
+from models.decode import PEAK_INDICES, PEAK_SCORES, decode
 from models.layout import Layout
 from models.preprocess import letterbox_affine, to_network_input
 from models.runtime import DEFAULT_MODEL, OnnxModel, RuntimeOptions
@@ -642,11 +642,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     no_peaks = [
         {k: v for k, v in o.items() if k not in (PEAK_SCORES, PEAK_INDICES)} for o in outputs
     ]
-    config = DecodeConfig(
-        score_threshold=detector.score_threshold(PipelineOptions(args.score_threshold)),
-        training_focal=detector.model.info.training_focal,
-        depth_confidence=detector.model.info.depth_confidence,
-    )
+    config = detector.decode_config(PipelineOptions(args.score_threshold))
 
     def head_decode(k: int, outs: list[dict[str, NDArray]]) -> tuple[Detections, PairConstraints]:
         i = k % len(outs)

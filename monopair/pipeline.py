@@ -111,6 +111,20 @@ class Detector:
             return self.model.info.score_threshold
         return options.score_threshold
 
+    def decode_config(self, options: PipelineOptions) -> DecodeConfig:
+        """How ``postprocess`` decodes under ``options``: theirs plus the model's measured
+        facts (training focal, sigma scales, depth confidence, recommended threshold)."""
+        info = self.model.info
+        return DecodeConfig(
+            score_threshold=self.score_threshold(options),
+            max_detections=options.max_detections,
+            focal_correction=options.focal_correction,
+            training_focal=info.training_focal,
+            pair_score_threshold=options.pair_score_threshold,
+            sigma_scale=info.sigma_scale,
+            depth_confidence=info.depth_confidence,
+        )
+
     def refines(self, options: PipelineOptions) -> bool:
         """Whether ``options`` get the pair refinement (None: the model's recommendation)."""
         if self.model.info.variant != "monopair":
@@ -129,15 +143,7 @@ class Detector:
         timings: dict[str, float] = {}
         tic = time.perf_counter()
         scale = self.model.info.sigma_scale
-        config = DecodeConfig(
-            score_threshold=self.score_threshold(options),
-            max_detections=options.max_detections,
-            focal_correction=options.focal_correction,
-            training_focal=self.model.info.training_focal,
-            pair_score_threshold=options.pair_score_threshold,
-            sigma_scale=scale,
-            depth_confidence=self.model.info.depth_confidence,
-        )
+        config = self.decode_config(options)
         detections, pairs = decode(outputs, self.layout, calib, affine, image_size, config)
         detections = with_location_sigma(detections, calib)
         tic = _lap(timings, "head_decode", tic)
