@@ -27,8 +27,6 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.staticfiles import StaticFiles
 
-from monopair.pipeline import PipelineOptions
-
 from .access import AccessMiddleware
 from .errors import ServiceError, bad_request, invalid, unsupported
 from .inputs import (
@@ -183,7 +181,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         job = Job(
             image=image,
             camera=camera,
-            options=_options(fields),
+            options=fields.to_options(),
             output="png" if fields.render else fields.format,
             received_at=received,
             deadline=received + settings.request_timeout_s,
@@ -266,14 +264,6 @@ async def _within(settings: ServiceSettings, reading: Awaitable[T]) -> T:
             "request_timeout",
             f"the upload took longer than {settings.request_timeout_s:g} s",
         ) from None
-
-
-def _options(fields: BatchFields | DetectFields) -> PipelineOptions:
-    return PipelineOptions(
-        score_threshold=fields.score_threshold,
-        refine=fields.refine,
-        focal_correction=fields.focal_correction,
-    )
 
 
 def _rounded(timings: dict[str, float]) -> dict[str, float]:
@@ -403,7 +393,7 @@ async def _batch_lines(
 ) -> AsyncIterator[bytes]:
     """NDJSON lines in completion order; at most ``workers`` of this batch in flight."""
     gate = asyncio.Semaphore(predictor.plan.workers)
-    options = _options(fields)
+    options = fields.to_options()
 
     async def one(index: int, upload: Upload) -> tuple[bool, bytes]:
         head = {"index": index, "filename": upload.filename}

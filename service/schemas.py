@@ -12,6 +12,7 @@ from typing import Any, Literal, get_type_hints
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 
+from monopair.pipeline import PipelineOptions
 from solver.refine import RefineSummary
 
 KITTI_P2 = (
@@ -74,6 +75,14 @@ class OptionFields(_Strict):
     focal_correction: bool = Field(
         default=False, description="scale depth by fx / the training camera's fx"
     )
+
+    def to_options(self) -> PipelineOptions:
+        """The pipeline options these fields ask for (unset ones: the model's defaults)."""
+        return PipelineOptions(
+            score_threshold=self.score_threshold,
+            refine=self.refine,
+            focal_correction=self.focal_correction,
+        )
 
 
 class StreamConfig(IntrinsicsFields, OptionFields):

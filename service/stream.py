@@ -72,12 +72,7 @@ async def _read_config(websocket: WebSocket) -> tuple[Calibration, PipelineOptio
         raise bad_request("the first message must be a JSON object", "config")
     config = validate_fields(StreamConfig, raw)
     camera = resolve_camera(config)
-    options = PipelineOptions(
-        score_threshold=config.score_threshold,
-        refine=config.refine,
-        focal_correction=config.focal_correction,
-    )
-    return camera, options
+    return camera, config.to_options()
 
 
 async def run_stream(
