@@ -36,12 +36,16 @@ def backproject(P: ArrayLike, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> Float
     is kept: dropping it shifts u by about fx * tx / z pixels.
     """
     P = np.asarray(P, dtype=np.float64)
-    u, v, z = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (u, v, z)))
+    u, v, z = (np.asarray(a, dtype=np.float64) for a in (u, v, z))
+    if not u.shape == v.shape == z.shape:
+        u, v, z = np.broadcast_arrays(u, v, z)
     w = z * P[2, 2] + P[2, 3]  # homogeneous scale = depth seen by this camera
     # Solve [fx 0 cx; 0 fy cy] x = ... for the general upper-triangular P (skew P[0,1] kept).
-    y = (v * w - P[1, 2] * z - P[1, 3]) / P[1, 1]
-    x = (u * w - P[0, 1] * y - P[0, 2] * z - P[0, 3]) / P[0, 0]
-    return np.stack([x, y, z], axis=-1)
+    out = np.empty(u.shape + (3,))
+    out[..., 1] = (v * w - P[1, 2] * z - P[1, 3]) / P[1, 1]
+    out[..., 0] = (u * w - P[0, 1] * out[..., 1] - P[0, 2] * z - P[0, 3]) / P[0, 0]
+    out[..., 2] = z
+    return out
 
 
 def ray_angle(x: ArrayLike, z: ArrayLike) -> FloatArray:

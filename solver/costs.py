@@ -22,6 +22,7 @@ from models.geometry import backproject
 from .uncertainty import backproject_jacobian_entries
 
 FloatArray = NDArray[np.float64]
+_END_SIGN = np.array([[1.0], [-1.0]])  # t of dq/dc = t R + ... for the ends c_i, c_j
 
 
 def pair_residuals(
@@ -43,11 +44,12 @@ def pair_residuals(
     """
     P = np.asarray(P, dtype=np.float64)
     si = np.asarray(s_i, dtype=np.float64).reshape(-1, 3)
-    s = np.concatenate([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)])
     M = si.shape[0]
-    c = backproject(P, s[:, 0], s[:, 1], s[:, 2])  # eq. 2, (2M, 3)
-    d = c[:M] - c[M:]
-    p = 0.5 * (c[:M] + c[M:])
+    s = np.concatenate([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)]).reshape(2, M, 3)
+    u, v, z = s[..., 0], s[..., 1], s[..., 2]  # (2, M): the i ends, then the j ends
+    c = backproject(P, u, v, z)  # eq. 2, (2, M, 3)
+    d = c[0] - c[1]
+    p = 0.5 * (c[0] + c[1])
     rho = np.hypot(p[:, 0], p[:, 2])
     cos, sin = p[:, 2] / rho, p[:, 0] / rho
     q = np.empty((M, 3))
@@ -57,25 +59,22 @@ def pair_residuals(
     r = np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(q)
     if not jacobian:
         return r, None, None
-    # G = dq/dc = 1/2 (dR/dgamma d)(dgamma/dp)^T + t R (eq. 4), t = +1 for c_i and -1 for c_j,
-    # rows i then j: with a = -q_z / (2 rho) and b = q_x / (2 rho), G = [[cos (a + t), 0,
+    # G = dq/dc = 1/2 (dR/dgamma d)(dgamma/dp)^T + t R (eq. 4), t = +1 for c_i and -1 for c_j
+    # (rows of _END_SIGN): with a = -q_z / (2 rho) and b = q_x / (2 rho), G = [[cos (a + t), 0,
     # -sin (a + t)], [0, t, 0], [b cos + t sin, 0, t cos - b sin]]; then J = -sgn(q) G B.
-    t = np.repeat([1.0, -1.0], M)
-    cos2, sin2 = np.tile(cos, 2), np.tile(sin, 2)
-    half_over_rho = 0.5 / rho
-    a_t = np.tile(-q[:, 2] * half_over_rho, 2) + t
-    b = np.tile(q[:, 0] * half_over_rho, 2)
-    g00, g02 = cos2 * a_t, -sin2 * a_t
-    g20, g22 = b * cos2 + t * sin2, t * cos2 - b * sin2
-    dx_du, dx_dv, dx_dz, dy_dv, dy_dz = backproject_jacobian_entries(
-        P, s[:, 0], s[:, 1], s[:, 2]
-    )  # B = dc/ds (eq. 2)
-    J = np.zeros((2 * M, 3, 3))
-    J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = g00 * dx_du, g00 * dx_dv, g00 * dx_dz + g02
-    J[:, 1, 1], J[:, 1, 2] = t * dy_dv, t * dy_dz
-    J[:, 2, 0], J[:, 2, 1], J[:, 2, 2] = g20 * dx_du, g20 * dx_dv, g20 * dx_dz + g22
-    J *= -np.sign(np.tile(q, (2, 1)))[:, :, None]
-    return r, J[:M], J[M:]
+    # Both ends in one (2, M) pass: small arrays, so the cost is the number of numpy calls.
+    t = _END_SIGN
+    a_t = (-0.5 / rho) * q[:, 2] + t
+    b = (0.5 / rho) * q[:, 0]
+    g00, g02 = cos * a_t, -sin * a_t
+    g20, g22 = b * cos + t * sin, t * cos - b * sin
+    dx_du, dx_dv, dx_dz, dy_dv, dy_dz = backproject_jacobian_entries(P, u, v, z)  # B = dc/ds
+    J = np.zeros((2, M, 3, 3))
+    J[..., 0, 0], J[..., 0, 1], J[..., 0, 2] = g00 * dx_du, g00 * dx_dv, g00 * dx_dz + g02
+    J[..., 1, 1], J[..., 1, 2] = t * dy_dv, t * dy_dz
+    J[..., 2, 0], J[..., 2, 1], J[..., 2, 2] = g20 * dx_du, g20 * dx_dv, g20 * dx_dz + g22
+    J *= -np.sign(q)[:, :, None]
+    return r, J[0], J[1]
 
 
 def location_residuals(s: ArrayLike, s_observed: ArrayLike) -> tuple[FloatArray, FloatArray]:
