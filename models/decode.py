@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from kitti.iou import box2d_overlap_matrix
+
 from . import geometry
 from .layout import Layout
 from .pairs import match_pairs
@@ -76,6 +78,24 @@ class DecodeConfig:
     # sure their depth is, too (0: the heatmap alone, the paper's). ``monopair calibrate``
     # measures the value and stores it in the model (``monopair.scoring``).
     depth_confidence: float = 0.0
+    # Class-wise 2D NMS: of two boxes of one class overlapping by more than this IoU only the
+    # higher-scored is kept (None: the 3x3 peak rule alone, the paper's). Measured per model
+    # by ``monopair calibrate`` (``monopair.scoring``).
+    nms_iou: float | None = None
+
+
+def suppress_duplicates(
+    bbox: NDArray[np.float64], cls: NDArray[np.int64], score: NDArray[np.float64], iou: float
+) -> NDArray[np.int64]:
+    """Greedy class-wise 2D NMS, highest score first: the kept indices, by descending score."""
+    order = np.argsort(-np.asarray(score), kind="stable")
+    overlap = box2d_overlap_matrix(bbox, bbox) > iou
+    overlap &= np.asarray(cls)[:, None] == np.asarray(cls)[None, :]
+    kept: list[int] = []
+    for d in order:
+        if not overlap[d, kept].any():
+            kept.append(int(d))
+    return np.asarray(kept, dtype=np.int64)
 
 
 def find_peaks(heatmap: NDArray[np.float32], k: int) -> tuple[NDArray, NDArray]:
@@ -151,7 +171,10 @@ def decode(
     finite = np.all(np.isfinite(values), axis=1) & (depth > geometry.NEAR_PLANE)
     finite &= np.all(dims > 0, axis=1) & (sigma_z > 0) & (sigma_uv_px > 0)
     sel = np.flatnonzero(finite & (scores >= config.score_threshold))
-    sel = sel[np.argsort(-scores[sel], kind="stable")][: config.max_detections]
+    sel = sel[np.argsort(-scores[sel], kind="stable")]
+    if config.nms_iou is not None:
+        sel = sel[suppress_duplicates(bbox[sel], cls[sel], scores[sel], config.nms_iou)]
+    sel = sel[: config.max_detections]
 
     center = geometry.backproject(calib.P, center_uv[sel, 0], center_uv[sel, 1], depth[sel])
     alpha = decode_orientation(rot[sel])

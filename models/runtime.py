@@ -86,6 +86,13 @@ class ModelInfo:
         return float(self.scoring.get("depth_confidence", 0.0))
 
     @property
+    def nms_iou(self) -> float | None:
+        """``DecodeConfig.nms_iou`` as ``monopair calibrate`` measured it (None: no NMS beyond
+        the 3x3 peak rule, when unmeasured)."""
+        value = self.scoring.get("nms_iou")
+        return None if value is None else float(value)
+
+    @property
     def score_threshold(self) -> float:
         """The score threshold ``monopair calibrate`` recommends for this model's scores
         (``DEFAULT_SCORE_THRESHOLD`` when unmeasured)."""
@@ -108,6 +115,11 @@ def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, d
             raise ValueError(
                 f"scoring.{key} must be a finite number in [0, {upper:g}], got {value!r}"
             )
+    nms = scoring.get("nms_iou")
+    if nms is not None and not (
+        isinstance(nms, int | float) and not isinstance(nms, bool) and 0 < nms <= 1
+    ):
+        raise ValueError(f"scoring.nms_iou must be null or a number in (0, 1], got {nms!r}")
     return scale, refinement, scoring
 
 
@@ -215,6 +227,7 @@ def describe(info: ModelInfo) -> dict:
         "sigma_scale": json.loads(info.sigma_scale.to_json()),
         "scoring": info.scoring,
         "depth_confidence": info.depth_confidence,
+        "nms_iou": info.nms_iou,
         "score_threshold": info.score_threshold,
         "version": info.metadata.get("version", ""),
         "network": json.loads(info.metadata.get("network", "{}") or "{}"),

@@ -1,6 +1,6 @@
 """``monopair calibrate MODEL.onnx --data ROOT``: calibrate the uncertainties and decide the
-refinement default and the score's depth confidence, measured, and record them in the model's
-ONNX metadata.
+refinement default and the score's depth confidence and NMS, measured, and record them in the
+model's ONNX metadata.
 
 1. On calibration frames (``--train-split``; ``scripts/build_model.sh`` uses one half of
    val, ``configs/splits/val_calib.txt``, and measures on the other: the network has fitted
@@ -20,8 +20,10 @@ Then the score's depth confidence is chosen on the calibration frames: the detec
 becomes the heatmap peak x exp(-c sigma_z / z) (``DecodeConfig.depth_confidence``), so that
 detections whose depth the network is unsure of rank lower; c is the candidate of
 ``DEPTH_CONFIDENCES`` (0: the heatmap alone) with the largest moderate+hard Car AP there
-(BEV/3D and 2D, refinement off), and its change against 0 is measured on the val frames.
-The score threshold recommended to the service is the one that keeps the Car recall that a
+(BEV/3D and 2D, refinement off). Under it, the class-wise 2D NMS IoU
+(``DecodeConfig.nms_iou``) is chosen the same way from ``NMS_IOUS`` (None: the 3x3 peak rule
+alone): at low thresholds one car can give two peaks. Both are measured on the val frames,
+against the paper's score (heatmap alone, no NMS) and the NMS against none. The score threshold recommended to the service is the one that keeps the Car recall that a
 heatmap threshold of 0.3 had on the calibration frames (the depth confidence lowers every
 score, so 0.3 would now find fewer cars).
 
@@ -34,8 +36,8 @@ the largest gain there, and the refinement uses it; steps 2-3 are measured with 
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
 (``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z], "delta": {...},
-"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "score_threshold": t,
-"delta": {...}, ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
+"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "nms_iou": iou, "score_threshold": t,
+"delta": {...}, "nms_delta": {...}, ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
 (train extra) to rewrite the file.
 """
 
@@ -43,8 +45,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -254,29 +258,37 @@ def refinement_verdict(reports: dict, frames: int) -> dict:
 
 # candidates for DecodeConfig.depth_confidence (0: the heatmap score alone, the paper's)
 DEPTH_CONFIDENCES = (0.0, 5.0, 10.0, 20.0, 40.0)
+# candidates for DecodeConfig.nms_iou (None: the 3x3 peak rule alone, the paper's)
+NMS_IOUS = (None, 0.8, 0.7, 0.6, 0.5)
+# the cells the score's settings are chosen by: the refinement's, plus Car 2D@0.7 (the score
+# ranks the 2D boxes too)
+SCORE_CELLS = (*CELLS, ("strict", "bbox"))
 
 
 def set_depth_confidence(detector: Detector, value: float) -> None:
-    detector.model.info.scoring = {"depth_confidence": value}
+    info = detector.model.info
+    info.scoring = info.scoring | {"depth_confidence": value}
 
 
-def choose_depth_confidence(
-    train: Frames, options: PipelineOptions, scale: SigmaScale
-) -> tuple[float, dict[str, float]]:
-    """The depth confidence of the score (``DecodeConfig``) that ranks the detections of the
-    calibration frames best (the largest sum of the moderate+hard Car BEV/3D @0.5/0.7 and, as
-    the score ranks the 2D boxes too, 2D@0.7 cells, refinement off), left in force; also every
-    candidate's sum."""
-    set_scale(train.detector, scale)
-    cells = (*CELLS, ("strict", "bbox"))
+def set_nms_iou(detector: Detector, value: float | None) -> None:
+    info = detector.model.info
+    info.scoring = info.scoring | {"nms_iou": value}
+
+
+def choose_score_setting(
+    train: Frames, options: PipelineOptions, candidates: tuple, apply: Callable
+) -> tuple[Any, dict[str, float]]:
+    """Of ``candidates`` (each put in force by ``apply(detector, value)``), the one whose
+    detections of the calibration frames score best: the largest sum of the moderate+hard
+    ``SCORE_CELLS``, refinement off. Left in force; also every candidate's sum."""
     sums = {}
-    for value in DEPTH_CONFIDENCES:
-        set_depth_confidence(train.detector, value)
+    for value in candidates:
+        apply(train.detector, value)
         report = evaluate_val(train, options, refine=False)
-        sums[value] = sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in cells)
-    best = max(sums, key=lambda value: sums[value])  # ties: the first, the heatmap alone
-    set_depth_confidence(train.detector, best)
-    return best, {f"{value:g}": round(total, 3) for value, total in sums.items()}
+        sums[value] = sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in SCORE_CELLS)
+    best = max(sums, key=lambda value: sums[value])  # ties: the first, the paper's
+    apply(train.detector, best)
+    return best, {"none" if v is None else f"{v:g}": round(total, 3) for v, total in sums.items()}
 
 
 # the heatmap score threshold the service used before the depth confidence (CenterNet's 0.3):
@@ -316,21 +328,32 @@ def recommended_threshold(train: Frames, options: PipelineOptions, chosen: float
 
 
 def scoring_record(
-    val: Frames, options: PipelineOptions, chosen: float, sums: dict
+    val: Frames, options: PipelineOptions, chosen: dict, sums: dict
 ) -> tuple[dict, dict]:
-    """``monopair.scoring``: the chosen depth confidence, the sums it was chosen by, and its
-    AP change on the held-out frames against the heatmap score alone (BEV/3D cells, plus Car
-    2D@0.7); and the held-out report with it (refinement off). Leaves ``chosen`` in force."""
-    set_depth_confidence(val.detector, 0.0)
-    plain = evaluate_val(val, options, refine=False)
-    set_depth_confidence(val.detector, chosen)
-    ranked = evaluate_val(val, options, refine=False)
-    delta, car_gain = ap_change(plain, ranked)
-    was, now = (r["Car"]["strict"]["bbox"]["AP40"] for r in (plain, ranked))
-    delta["Car"]["bbox@0.7"] = [round(b - a, 3) for a, b in zip(was, now, strict=True)]
-    record = {"depth_confidence": chosen, "car_sum_by_value_on_calibration_frames": sums,
-              "delta": delta, "car_gain_sum": car_gain, "frames": len(val.frames)}  # fmt: skip
-    return record, ranked
+    """``monopair.scoring``: the ``chosen`` settings (depth confidence, NMS IoU), the sums they
+    were chosen by, and on the held-out frames the AP change of both against the paper's
+    score (the heatmap alone, no NMS) and of the NMS alone (BEV/3D cells, plus Car 2D@0.7);
+    and the held-out report with them (refinement off). Leaves ``chosen`` in force."""
+    reports = {}
+    for name, confidence, nms in (
+        ("paper", 0.0, None),
+        ("no_nms", chosen["depth_confidence"], None),
+        ("chosen", chosen["depth_confidence"], chosen["nms_iou"]),
+    ):
+        set_depth_confidence(val.detector, confidence)
+        set_nms_iou(val.detector, nms)
+        reports[name] = evaluate_val(val, options, refine=False)
+    record = dict(chosen)
+    for key, before in (("delta", "paper"), ("nms_delta", "no_nms")):
+        delta, car_gain = ap_change(reports[before], reports["chosen"])
+        was, now = (
+            r["Car"]["strict"]["bbox"]["AP40"] for r in (reports[before], reports["chosen"])
+        )
+        delta["Car"]["bbox@0.7"] = [round(b - a, 3) for a, b in zip(was, now, strict=True)]
+        record[key] = delta
+        record[key.replace("delta", "car_gain_sum")] = car_gain
+    record |= {"car_sum_by_setting_on_calibration_frames": sums, "frames": len(val.frames)}
+    return record, reports["chosen"]
 
 
 def write_metadata(path: Path, out: Path, entries: dict[str, str]) -> None:
@@ -438,12 +461,18 @@ def main(args: argparse.Namespace) -> int:
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
-    set_depth_confidence(detector, 0.0)  # the sigmas are fitted on the heatmap's ranking
+    detector.model.info.scoring = {}  # the sigmas are fitted on the heatmap's ranking
     base, raw = fit_scales(train, options)
-    confidence, sums = choose_depth_confidence(train, options, base)  # left in force
-    threshold = recommended_threshold(train, options, confidence)
+    set_scale(detector, base)
+    chosen, sums = {}, {}
+    for key, candidates, apply in (
+        ("depth_confidence", DEPTH_CONFIDENCES, set_depth_confidence),
+        ("nms_iou", NMS_IOUS, set_nms_iou),
+    ):  # each left in force for the next
+        chosen[key], sums[key] = choose_score_setting(train, options, candidates, apply)
+    threshold = recommended_threshold(train, options, chosen["depth_confidence"])
     solve, gains = choose_solve(train, options, base)  # leaves ``base`` in force
-    scoring, report_off = scoring_record(val, options, confidence, sums)
+    scoring, report_off = scoring_record(val, options, chosen, sums)
     scoring |= threshold
     run = run_solve(train, val, options, solve, base, report_off)
     scale, ratios = run.scale, run.ratios
@@ -468,9 +497,11 @@ def main(args: argparse.Namespace) -> int:
     write_metadata(model, Path(args.out or model), entries)
     print(f"sigma scales: {scale.to_json()}")
     print(
-        f"score depth confidence: {confidence:g} (Car moderate+hard sum on the calibration "
-        f"frames by value: {sums}; on val against none: {scoring['car_gain_sum']:+.2f}, "
-        f"2D@0.7 {scoring['delta']['Car']['bbox@0.7']})"
+        f"score: depth confidence {chosen['depth_confidence']:g}, NMS IoU {chosen['nms_iou']} "
+        f"(Car moderate+hard sums on the calibration frames: {sums}); on val against the "
+        f"paper's score {scoring['car_gain_sum']:+.2f} (2D@0.7 "
+        f"{scoring['delta']['Car']['bbox@0.7']}), of the NMS alone "
+        f"{scoring['nms_car_gain_sum']:+.2f} (2D@0.7 {scoring['nms_delta']['Car']['bbox@0.7']})"
     )
     print(
         f"recommended score threshold: {scoring['score_threshold']:g} (keeps the "

@@ -20,8 +20,8 @@ import numpy as np
 from tqdm import tqdm
 
 from kitti.io import KittiObject, read_calib, write_label
-from kitti.iou import box2d_overlap_matrix
 from models.dataset import image_files
+from models.decode import suppress_duplicates
 from models.types import Detections
 
 from .images import decode_image
@@ -39,23 +39,13 @@ class PseudoLabelRule:
             raise ValueError(f"need 0 < ignore <= keep <= 1, got {self.ignore}, {self.keep}")
 
 
-def nms_2d(detections: Detections, iou: float) -> Detections:
-    """Greedy class-wise NMS on the 2D boxes, highest score first."""
-    order = np.argsort(-detections.score, kind="stable")
-    overlap = box2d_overlap_matrix(detections.bbox, detections.bbox)
-    same_class = detections.cls[:, None] == detections.cls[None, :]
-    kept: list[int] = []
-    for d in order:
-        if not any(same_class[d, k] and overlap[d, k] > iou for k in kept):
-            kept.append(int(d))
-    return detections.select(np.array(sorted(kept), dtype=np.int64))
-
-
 def pseudo_label_rows(
     detections: Detections, classes: tuple[str, ...], rule: PseudoLabelRule
 ) -> list[KittiObject]:
     """Label rows for one frame: confident detections, then DontCare for the unsure ones."""
-    detections = nms_2d(detections.select(detections.score >= rule.ignore), rule.nms_iou)
+    detections = detections.select(detections.score >= rule.ignore)
+    kept = suppress_duplicates(detections.bbox, detections.cls, detections.score, rule.nms_iou)
+    detections = detections.select(np.sort(kept))
     rows = to_kitti_objects(detections.select(detections.score >= rule.keep), classes)
     unsure = detections.select(detections.score < rule.keep)
     rows += [

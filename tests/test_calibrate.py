@@ -177,6 +177,15 @@ def test_the_score_uses_the_depth_confidence_the_model_records(tmp_path):
     for bad in (-0.1, 1.5, "0.2", float("nan")):
         with pytest.raises(ModelError, match="bad calibration metadata.*score_threshold"):
             Detector(model_with({"score_threshold": bad}))
+    # the NMS the model records is the default of every decode
+    assert detector.model.info.nms_iou is None and describe(detector.model.info)["nms_iou"] is None
+    folding = Detector(model_with({"depth_confidence": 10.0, "nms_iou": 0.5}))
+    assert folding.decode_config(options).nms_iou == 0.5
+    folded = folding.postprocess(outputs, affine, (1242, 375), camera, options).detections
+    assert 0 < len(folded) < len(ranked)  # noise gives overlapping peaks
+    for bad in (0, 1.5, "0.5", True):
+        with pytest.raises(ModelError, match="bad calibration metadata.*nms_iou"):
+            Detector(model_with({"nms_iou": bad}))
     with pytest.raises(ModelError, match="scoring must be a JSON object"):
         Detector(model_with([1]))  # type: ignore[arg-type]
 
@@ -207,7 +216,7 @@ def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
 def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
     pytest.importorskip("onnx")
-    from monopair.calibrate import DEPTH_CONFIDENCES
+    from monopair.calibrate import DEPTH_CONFIDENCES, NMS_IOUS
     from monopair.cli import main
     from monopair.pipeline import Detector
 
@@ -217,16 +226,25 @@ def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
     args = ["calibrate", str(DEFAULT_MODEL), "--data", str(root), "--out", str(out)]
     assert main([*args, "--train-frames", "3", "--json", str(report)]) == 0
     scoring = json.loads(report.read_text())["scoring"]
-    sums = scoring["car_sum_by_value_on_calibration_frames"]
+    sums = scoring["car_sum_by_setting_on_calibration_frames"]["depth_confidence"]
     assert set(sums) == {f"{value:g}" for value in DEPTH_CONFIDENCES}
     # the best sum wins; ties go to the first candidate (the heatmap score alone)
     best = next(value for value in DEPTH_CONFIDENCES if sums[f"{value:g}"] == max(sums.values()))
     assert scoring["depth_confidence"] == best
-    assert set(scoring["delta"]["Car"]) == {"bev@0.5", "3d@0.5", "bev@0.7", "3d@0.7", "bbox@0.7"}
+    nms_sums = scoring["car_sum_by_setting_on_calibration_frames"]["nms_iou"]
+    names = ["none" if v is None else f"{v:g}" for v in NMS_IOUS]
+    assert list(nms_sums) == names
+    best_nms = next(
+        v for v, n in zip(NMS_IOUS, names, strict=True) if nms_sums[n] == max(nms_sums.values())
+    )
+    assert scoring["nms_iou"] == best_nms
+    cells = {"bev@0.5", "3d@0.5", "bev@0.7", "3d@0.7", "bbox@0.7"}
+    assert set(scoring["delta"]["Car"]) == set(scoring["nms_delta"]["Car"]) == cells
     # the recommended threshold: never under calibrate's own (0.1), recorded with its rule
     assert 0.1 <= scoring["score_threshold"] <= 1.0 and scoring["heatmap_threshold"] == 0.3
     info = Detector(out).model.info
     assert info.depth_confidence == best and info.scoring == scoring
+    assert info.nms_iou == best_nms
     assert info.score_threshold == scoring["score_threshold"]
 
 

@@ -80,6 +80,25 @@ def test_depth_confidence_ranks_sure_depths_first_and_thresholds_the_final_score
     assert len(none) == 0
 
 
+def test_nms_drops_the_weaker_copy_of_a_car_before_pairs_are_formed():
+    # two Car peaks two cells apart (20-cell boxes: IoU 0.82) and a third car far away
+    out = with_peaks(dense_outputs(), [(0, 20, 40), (0, 20, 42), (0, 20, 100)])
+    out["heatmap"][0, 0, 20, 42] = 0.8
+    out["box_size"][:] = 20.0
+    calib = Calibration(P)
+    both, pairs = decode(out, LAYOUT, calib, AFFINE, (1242, 375))
+    assert len(both) == 3
+    config = DecodeConfig(nms_iou=0.7)
+    kept, kept_pairs = decode(out, LAYOUT, calib, AFFINE, (1242, 375), config)
+    assert kept.score.tolist() == pytest.approx([0.9, 0.9])  # the 0.8 copy went
+    assert np.all(np.abs(kept.bbox[:, 0] - both.bbox[2, 0]) > 1)  # ... not the far car
+    assert np.all(kept_pairs.i < 2) and np.all(kept_pairs.j < 2)  # pairs index kept ones
+    # other classes on the same pixels are not duplicates
+    out["heatmap"][0, 1, 20, 42], out["heatmap"][0, 0, 20, 42] = 0.8, 0.0
+    mixed, _ = decode(out, LAYOUT, calib, AFFINE, (1242, 375), config)
+    assert sorted(mixed.cls.tolist()) == [0, 0, 1]
+
+
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     from monopair.cli import main

@@ -7,10 +7,11 @@ import pytest
 
 from kitti.io import read_label
 from models.dataset import image_files
+from models.decode import suppress_duplicates
 from models.layout import Layout
 from models.runtime import DEFAULT_MODEL
 from models.types import Detections
-from monopair.pseudo_label import PseudoLabelRule, nms_2d, pseudo_label_rows
+from monopair.pseudo_label import PseudoLabelRule, pseudo_label_rows
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 
@@ -40,9 +41,10 @@ def test_nms_folds_duplicates_of_one_class_only():
     dets = detections(
         [0, 0, 1, 0], [0.3, 0.4, 0.5, 0.2], [car, near_copy, car, [400, 100, 450, 150]]
     )
-    kept = nms_2d(dets, 0.5)
+    kept = suppress_duplicates(dets.bbox, dets.cls, dets.score, 0.5)
     # the lower-scored car copy goes; the pedestrian on the same pixels and the far car stay
-    assert sorted(kept.score.tolist()) == [0.2, 0.4, 0.5]
+    assert kept.tolist() == [2, 1, 3]  # by descending score
+    assert suppress_duplicates(dets.bbox, dets.cls, dets.score, 0.95).tolist() == [2, 1, 0, 3]
 
 
 def test_rows_keep_confident_ignore_unsure_and_drop_the_rest():
