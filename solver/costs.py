@@ -4,14 +4,16 @@ The variables are one vertex s_i = (u_i, v_i, z_i) per paired object: the projec
 centre in image pixels and the centre depth in metres. The 3D centre c_i is eq. 2 with the
 camera's full 3x4 P (``models.geometry.backproject``).
 
-The math lives in pure vectorised functions (``pair_residuals``, ``location_residuals``);
-``PairDistanceCost`` (a Python ``pyceres.CostFunction``) is a thin adapter over the first,
+The math lives in pure vectorised functions (``pair_residuals`` = ``pair_geometry`` then
+``pair_jacobian``, ``location_residuals``); ``PairDistanceCost`` (a Python
+``pyceres.CostFunction``) is a thin adapter over the first,
 and ``location_prior`` is Ceres' C++ ``NormalPrior`` (the location term is linear).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pyceres
@@ -25,29 +27,25 @@ FloatArray = NDArray[np.float64]
 _END_SIGN = np.array([[1.0], [-1.0]])  # t of dq/dc = t R + ... for the ends c_i, c_j
 
 
-def pair_residuals(
-    P: ArrayLike,
-    s_i: ArrayLike,
-    s_j: ArrayLike,
-    distance: ArrayLike,
-    jacobian: bool = True,
-) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-    """Raw pair residuals r = k~^v_ij - k^v_ij (M, 3) and dr/ds_i, dr/ds_j (M, 3, 3).
+@dataclass(frozen=True)
+class PairGeometry:
+    """What the pair residuals and their Jacobian share at one point (``pair_geometry``)."""
 
-    k^v_ij = |q|, q = R(gamma_ij) d, d = c_i - c_j (eq. 3-4), gamma_ij = arctan(p_x / p_z) of
-    the midpoint p = (c_i + c_j) / 2, so cos(gamma) = p_z / rho, sin(gamma) = p_x / rho with
-    rho = |(p_x, p_z)|. gamma depends on the variables:
-    dq/dc_i = R + 1/2 (dR/dgamma d) (dgamma/dp)^T, dq/dc_j = -R + 1/2 (...), where
-    dR/dgamma d = (-q_z, 0, q_x) and dgamma/dp = (p_z, 0, -p_x) / rho^2; then
-    dr/ds = -sgn(q) dq/dc dc/ds (d|q|/dq = sgn(q), 0 at the kink q = 0). For p_z < 0 this is
-    gamma + pi, which flips q_x, q_z and so leaves k unchanged.
-    """
-    P = np.asarray(P, dtype=np.float64)
+    uvz: FloatArray  # (2, M, 3) the vertices s_i, then s_j
+    q: FloatArray  # (M, 3) R(gamma_ij) (c_i - c_j)
+    rho: FloatArray  # (M,) |(p_x, p_z)| of the midpoint p
+    cos: FloatArray  # (M,) cos(gamma_ij) = p_z / rho
+    sin: FloatArray  # (M,) sin(gamma_ij) = p_x / rho
+
+
+def pair_geometry(P: FloatArray, s_i: ArrayLike, s_j: ArrayLike) -> PairGeometry:
+    """k^v_ij = |q|, q = R(gamma_ij) d, d = c_i - c_j (eq. 3-4), gamma_ij = arctan(p_x / p_z)
+    of the midpoint p = (c_i + c_j) / 2. For p_z < 0 this is gamma + pi, which flips q_x, q_z
+    and so leaves k unchanged."""
     si = np.asarray(s_i, dtype=np.float64).reshape(-1, 3)
     M = si.shape[0]
-    s = np.concatenate([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)]).reshape(2, M, 3)
-    u, v, z = s[..., 0], s[..., 1], s[..., 2]  # (2, M): the i ends, then the j ends
-    c = backproject(P, u, v, z)  # eq. 2, (2, M, 3)
+    uvz = np.concatenate([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)]).reshape(2, M, 3)
+    c = backproject(P, uvz[..., 0], uvz[..., 1], uvz[..., 2])  # eq. 2, (2, M, 3)
     d = c[0] - c[1]
     p = 0.5 * (c[0] + c[1])
     rho = np.hypot(p[:, 0], p[:, 2])
@@ -56,25 +54,50 @@ def pair_residuals(
     q[:, 0] = cos * d[:, 0] - sin * d[:, 2]
     q[:, 1] = d[:, 1]
     q[:, 2] = sin * d[:, 0] + cos * d[:, 2]
-    r = np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(q)
-    if not jacobian:
-        return r, None, None
-    # G = dq/dc = 1/2 (dR/dgamma d)(dgamma/dp)^T + t R (eq. 4), t = +1 for c_i and -1 for c_j
-    # (rows of _END_SIGN): with a = -q_z / (2 rho) and b = q_x / (2 rho), G = [[cos (a + t), 0,
-    # -sin (a + t)], [0, t, 0], [b cos + t sin, 0, t cos - b sin]]; then J = -sgn(q) G B.
-    # Both ends in one (2, M) pass: small arrays, so the cost is the number of numpy calls.
-    t = _END_SIGN
+    return PairGeometry(uvz, q, rho, cos, sin)
+
+
+def pair_jacobian(P: FloatArray, g: PairGeometry) -> tuple[FloatArray, FloatArray]:
+    """dr/ds_i, dr/ds_j (M, 3, 3) of r = k~^v - |q| (``pair_geometry``).
+
+    gamma depends on the variables: dq/dc_i = R + 1/2 (dR/dgamma d) (dgamma/dp)^T,
+    dq/dc_j = -R + 1/2 (...), where dR/dgamma d = (-q_z, 0, q_x) and dgamma/dp =
+    (p_z, 0, -p_x) / rho^2; then dr/ds = -sgn(q) dq/dc dc/ds (d|q|/dq = sgn(q), 0 at the kink
+    q = 0). With t = +1 for c_i and -1 for c_j (rows of _END_SIGN), a = -q_z / (2 rho) and
+    b = q_x / (2 rho): G = dq/dc = [[cos (a + t), 0, -sin (a + t)], [0, t, 0],
+    [b cos + t sin, 0, t cos - b sin]], J = -sgn(q) G B (B = dc/ds, eq. 2). Both ends in one
+    (2, M) pass: small arrays, so the cost is the number of numpy calls.
+    """
+    q, rho, cos, sin, t = g.q, g.rho, g.cos, g.sin, _END_SIGN
     a_t = (-0.5 / rho) * q[:, 2] + t
     b = (0.5 / rho) * q[:, 0]
     g00, g02 = cos * a_t, -sin * a_t
     g20, g22 = b * cos + t * sin, t * cos - b * sin
-    dx_du, dx_dv, dx_dz, dy_dv, dy_dz = backproject_jacobian_entries(P, u, v, z)  # B = dc/ds
-    J = np.zeros((2, M, 3, 3))
+    u, v, z = g.uvz[..., 0], g.uvz[..., 1], g.uvz[..., 2]
+    dx_du, dx_dv, dx_dz, dy_dv, dy_dz = backproject_jacobian_entries(P, u, v, z)
+    J = np.zeros(g.uvz.shape + (3,))
     J[..., 0, 0], J[..., 0, 1], J[..., 0, 2] = g00 * dx_du, g00 * dx_dv, g00 * dx_dz + g02
     J[..., 1, 1], J[..., 1, 2] = t * dy_dv, t * dy_dz
     J[..., 2, 0], J[..., 2, 1], J[..., 2, 2] = g20 * dx_du, g20 * dx_dv, g20 * dx_dz + g22
     J *= -np.sign(q)[:, :, None]
-    return r, J[0], J[1]
+    return J[0], J[1]
+
+
+def pair_residuals(
+    P: ArrayLike,
+    s_i: ArrayLike,
+    s_j: ArrayLike,
+    distance: ArrayLike,
+    jacobian: bool = True,
+) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+    """Raw pair residuals r = k~^v_ij - k^v_ij (M, 3) and dr/ds_i, dr/ds_j (M, 3, 3)
+    (``pair_geometry``, ``pair_jacobian``)."""
+    P = np.asarray(P, dtype=np.float64)
+    g = pair_geometry(P, s_i, s_j)
+    r = np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(g.q)
+    if not jacobian:
+        return r, None, None
+    return (r, *pair_jacobian(P, g))
 
 
 def location_residuals(s: ArrayLike, s_observed: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -167,17 +190,25 @@ class PairDistanceCost(pyceres.CostFunction):
         self._scatter = (row * n3 + col).reshape(-1)
         self._block_weight = np.tile(self.sqrt_weight.reshape(M, 3), (2, 1))[:, :, None]
         self._jacobian_shape = (3 * M, n3)
+        self._geometry_key = b""  # the point ``_geometry`` was computed at (x.tobytes())
+        self._geometry: PairGeometry | None = None
         self.set_num_residuals(3 * self.edge_i.shape[0])
         self.set_parameter_block_sizes([3 * n for n in vertices_per_block])
 
     def weighted(self, x: FloatArray, jacobian: bool) -> tuple[FloatArray, FloatArray | None]:
         """Weighted residuals (3M,) and their dense Jacobian (3M, 3V) at stacked vertices x."""
-        r, J_i, J_j = pair_residuals(
-            self.P, x[self.edge_i], x[self.edge_j], self.distance, jacobian
-        )
+        # Ceres evaluates the residuals at a trial step, then, once it accepts the step, the
+        # Jacobian at the same point: the geometry is kept for that second call
+        key = x.tobytes()
+        geometry = self._geometry
+        if geometry is None or key != self._geometry_key:
+            geometry = pair_geometry(self.P, x[self.edge_i], x[self.edge_j])
+            self._geometry, self._geometry_key = geometry, key
+        r = self.distance - np.abs(geometry.q)
         rw = self.sqrt_weight * r.reshape(-1)
         J = None
-        if J_i is not None and J_j is not None:
+        if jacobian:
+            J_i, J_j = pair_jacobian(self.P, geometry)
             J = np.zeros(self._jacobian_shape)
             blocks = self._block_weight * np.concatenate([J_i, J_j])
             J.reshape(-1)[self._scatter] = blocks.reshape(-1)
