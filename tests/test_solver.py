@@ -198,6 +198,30 @@ def test_ceres_cost_jacobians_match_finite_differences(formulation):
     assert np.sum(r0**2) == pytest.approx(_objective(det, pairs, x0), rel=1e-12)
 
 
+def test_pair_cost_reuses_its_geometry_only_at_the_same_point():
+    """Ceres asks for the residuals at a trial step, then the Jacobian there: the cost keeps
+    the pair geometry between the two calls, and a call at any other point recomputes it."""
+    _, det, pairs = _scene(4, n=6)
+    graph = build_graph(det, pairs, P2)
+
+    def cost():
+        return PairDistanceCost(
+            P2, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [graph.n_vertices]
+        )
+
+    x1 = graph.observed.copy()
+    x2 = x1 + np.random.default_rng(0).normal(size=x1.shape) * [2.0, 2.0, 0.5]
+    kept = cost()
+    for x, jacobian in ((x1, False), (x1, True), (x2, True), (x1, False), (x2, False)):
+        r, J = kept.weighted(x, jacobian)
+        r_new, J_new = cost().weighted(x, jacobian)
+        np.testing.assert_array_equal(r, r_new)
+        assert (J is None) == (J_new is None) == (not jacobian)
+        if jacobian:
+            np.testing.assert_array_equal(J, J_new)
+    assert not np.allclose(kept.weighted(x1, False)[0], kept.weighted(x2, False)[0])
+
+
 # --- The optimum ----------------------------------------------------------------------------
 
 
