@@ -23,9 +23,10 @@ detections whose depth the network is unsure of rank lower; c is the candidate o
 (BEV/3D and 2D, refinement off). Under it, the class-wise 2D NMS IoU
 (``DecodeConfig.nms_iou``) is chosen the same way from ``NMS_IOUS`` (None: the 3x3 peak rule
 alone): at low thresholds one car can give two peaks. Both are measured on the val frames,
-against the paper's score (heatmap alone, no NMS) and the NMS against none. The score threshold recommended to the service is the one that keeps the Car recall that a
-heatmap threshold of 0.3 had on the calibration frames (the depth confidence lowers every
-score, so 0.3 would now find fewer cars).
+against the paper's score (heatmap alone, no NMS) and the NMS against none. The score
+threshold recommended to the service is the one that keeps the Car recall that a heatmap
+threshold of 0.3 had on the calibration frames (the depth confidence lowers every score, so
+0.3 would now find fewer cars).
 
 Before steps 2-3 the solve is chosen on the calibration frames: each ``solver.Weighting``
 (the paper's 1/sigma, inverse variance) times each discount of sigma^k in the solve
@@ -36,9 +37,9 @@ the largest gain there, and the refinement uses it; steps 2-3 are measured with 
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
 (``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z], "delta": {...},
-"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "nms_iou": iou, "score_threshold": t,
-"delta": {...}, "nms_delta": {...}, ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package
-(train extra) to rewrite the file.
+"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "nms_iou": iou,
+"score_threshold": t, "delta": {...}, "nms_delta": {...}, ...}``), ``monopair.calibration``
+(coverage report). Needs the ``onnx`` package (train extra) to rewrite the file.
 """
 
 from __future__ import annotations
