@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -266,29 +265,25 @@ NMS_IOUS = (None, 0.8, 0.7, 0.6, 0.5)
 SCORE_CELLS = (*CELLS, ("strict", "bbox"))
 
 
-def set_depth_confidence(detector: Detector, value: float) -> None:
+def set_scoring(detector: Detector, **entries: float | None) -> None:
+    """Put score settings (``depth_confidence``, ``nms_iou``) in force, the others kept."""
     info = detector.model.info
-    info.scoring = info.scoring | {"depth_confidence": value}
-
-
-def set_nms_iou(detector: Detector, value: float | None) -> None:
-    info = detector.model.info
-    info.scoring = info.scoring | {"nms_iou": value}
+    info.scoring = info.scoring | entries
 
 
 def choose_score_setting(
-    train: Frames, options: PipelineOptions, candidates: tuple, apply: Callable
+    train: Frames, options: PipelineOptions, key: str, candidates: tuple
 ) -> tuple[Any, dict[str, float]]:
-    """Of ``candidates`` (each put in force by ``apply(detector, value)``), the one whose
-    detections of the calibration frames score best: the largest sum of the moderate+hard
-    ``SCORE_CELLS``, refinement off. Left in force; also every candidate's sum."""
+    """Of ``candidates`` for the score setting ``key``, the one whose detections of the
+    calibration frames score best: the largest sum of the moderate+hard ``SCORE_CELLS``,
+    refinement off. Left in force; also every candidate's sum."""
     sums = {}
     for value in candidates:
-        apply(train.detector, value)
+        set_scoring(train.detector, **{key: value})
         report = evaluate_val(train, options, refine=False)
         sums[value] = sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in SCORE_CELLS)
     best = max(sums, key=lambda value: sums[value])  # ties: the first, the paper's
-    apply(train.detector, best)
+    set_scoring(train.detector, **{key: best})
     return best, {"none" if v is None else f"{v:g}": round(total, 3) for v, total in sums.items()}
 
 
@@ -315,9 +310,9 @@ def recommended_threshold(train: Frames, options: PipelineOptions, chosen: float
     """The score threshold that keeps the Car recall heatmap >= ``HEATMAP_THRESHOLD`` had on
     the calibration frames, under the depth confidence ``chosen`` (rounded down to 0.01, at
     least ``options.score_threshold``); leaves ``chosen`` in force."""
-    set_depth_confidence(train.detector, 0.0)
+    set_scoring(train.detector, depth_confidence=0.0)
     kept = int(np.sum(matched_car_scores(train, options) >= HEATMAP_THRESHOLD))
-    set_depth_confidence(train.detector, chosen)
+    set_scoring(train.detector, depth_confidence=chosen)
     scores = matched_car_scores(train, options)
     floor = float(options.score_threshold or 0.0)
     threshold = (
@@ -341,8 +336,7 @@ def scoring_record(
         ("no_nms", chosen["depth_confidence"], None),
         ("chosen", chosen["depth_confidence"], chosen["nms_iou"]),
     ):
-        set_depth_confidence(val.detector, confidence)
-        set_nms_iou(val.detector, nms)
+        set_scoring(val.detector, depth_confidence=confidence, nms_iou=nms)
         reports[name] = evaluate_val(val, options, refine=False)
     record = dict(chosen)
     for key, before in (("delta", "paper"), ("nms_delta", "no_nms")):
@@ -466,11 +460,9 @@ def main(args: argparse.Namespace) -> int:
     base, raw = fit_scales(train, options)
     set_scale(detector, base)
     chosen, sums = {}, {}
-    for key, candidates, apply in (
-        ("depth_confidence", DEPTH_CONFIDENCES, set_depth_confidence),
-        ("nms_iou", NMS_IOUS, set_nms_iou),
-    ):  # each left in force for the next
-        chosen[key], sums[key] = choose_score_setting(train, options, candidates, apply)
+    for key, candidates in (("depth_confidence", DEPTH_CONFIDENCES), ("nms_iou", NMS_IOUS)):
+        # each left in force for the next
+        chosen[key], sums[key] = choose_score_setting(train, options, key, candidates)
     threshold = recommended_threshold(train, options, chosen["depth_confidence"])
     solve, gains = choose_solve(train, options, base)  # leaves ``base`` in force
     scoring, report_off = scoring_record(val, options, chosen, sums)
