@@ -48,6 +48,19 @@ def backproject(P: ArrayLike, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> Float
     return out
 
 
+def backprojection_matrix(P: ArrayLike) -> FloatArray:
+    """Eq. 2 as a linear map: the (4, 3) A with c = (u w, v w, z, 1) A, w = P22 z + P23, for
+    the full 3x4 P (``backproject`` in one matrix product; for the solver's inner loop)."""
+    P = np.asarray(P, dtype=np.float64)
+    A = np.zeros((4, 3))
+    A[1:, 1] = 1.0 / P[1, 1], -P[1, 2] / P[1, 1], -P[1, 3] / P[1, 1]  # y
+    A[0, 0] = 1.0 / P[0, 0]  # x = (u w - P01 y - P02 z - P03) / P00
+    A[1:, 0] = -P[0, 1] * A[1:, 1] / P[0, 0]
+    A[2:, 0] -= P[0, 2:] / P[0, 0]
+    A[2, 2] = 1.0  # z
+    return A
+
+
 def ray_angle(x: ArrayLike, z: ArrayLike) -> FloatArray:
     """Viewing angle gamma = arctan(x / z) of a point (paper section 3.2)."""
     return np.arctan2(np.asarray(x, dtype=np.float64), np.asarray(z, dtype=np.float64))

@@ -16,9 +16,10 @@ import numpy as np
 import pyceres
 from numpy.typing import NDArray
 
+from models.geometry import backprojection_matrix
 from models.types import Detections, PairConstraints, sigma_per_axis
 
-from .costs import PairDistanceCost, location_prior, location_residuals, pair_residuals
+from .costs import PairDistanceCost, location_prior, pair_geometry, pair_jacobian, pair_residuals
 from .uncertainty import propagate_covariance
 
 FloatArray = NDArray[np.float64]
@@ -72,9 +73,12 @@ class PairGraph:
         return int(self.edge_i.shape[0])
 
 
-def valid_pair_mask(pairs: PairConstraints, n_detections: int) -> NDArray[np.bool_]:
-    """Pairs usable as edges: indices in range and distinct, finite distance, finite sigma > 0."""
-    i, j = np.asarray(pairs.i).reshape(-1), np.asarray(pairs.j).reshape(-1)
+def _pair_arrays(
+    pairs: PairConstraints,
+) -> tuple[IntArray, IntArray, FloatArray, FloatArray]:
+    """(i, j, distance (M, 3), sigma^k (M, 3)) of ``pairs``; ValueError if lengths disagree."""
+    i = np.asarray(pairs.i, np.int64).reshape(-1)
+    j = np.asarray(pairs.j, np.int64).reshape(-1)
     distance = np.asarray(pairs.distance, np.float64).reshape(-1, 3)
     raw_sigma = np.asarray(pairs.sigma, np.float64)
     if not (i.shape[0] == j.shape[0] == distance.shape[0] == raw_sigma.shape[0]):
@@ -82,10 +86,16 @@ def valid_pair_mask(pairs: PairConstraints, n_detections: int) -> NDArray[np.boo
             f"pair arrays disagree: i {i.shape}, j {j.shape}, distance {distance.shape}, "
             f"sigma {raw_sigma.shape}"
         )
-    sigma = sigma_per_axis(raw_sigma, i.shape[0])
+    return i, j, distance, sigma_per_axis(raw_sigma, i.shape[0])
+
+
+def valid_pair_mask(
+    i: IntArray, j: IntArray, distance: FloatArray, sigma_k: FloatArray, n_detections: int
+) -> NDArray[np.bool_]:
+    """Pairs usable as edges: indices in range and distinct, finite distance, finite sigma > 0."""
     in_range = (i >= 0) & (i < n_detections) & (j >= 0) & (j < n_detections) & (i != j)
     with np.errstate(invalid="ignore"):
-        good_sigma = np.all(np.isfinite(sigma) & (sigma > 0), axis=1)
+        good_sigma = np.all(np.isfinite(sigma_k) & (sigma_k > 0), axis=1)
         return in_range & np.all(np.isfinite(distance), axis=1) & good_sigma
 
 
@@ -101,46 +111,28 @@ def observations(detections: Detections) -> FloatArray:
 
 
 def gate_pairs(
-    detections: Detections, pairs: PairConstraints, P: FloatArray, keep: NDArray[np.bool_],
-    chi2: float,
+    P: FloatArray, observed: FloatArray, variance: FloatArray, i: IntArray, j: IntArray,
+    distance: FloatArray, sigma_k: FloatArray, chi2: float,
 ) -> NDArray[np.bool_]:  # fmt: skip
-    """Of the ``keep`` pairs, those whose residual at the network's own (u, v, z) is plausible:
+    """Which pairs (i, j) are plausible at the network's own s = (u, v, z) (``observed``,
+    (N, 3), with ``variance`` (N, 3) = (sigma_uv^2, sigma_uv^2, sigma_z^2)):
     d^2 = r^T C^-1 r <= ``chi2`` with C = diag(sigma_k^2) + J_i S_i J_i^T + J_j S_j J_j^T,
-    S = diag(sigma_uv^2, sigma_uv^2, sigma_z^2) (r, J_i, J_j from ``pair_residuals``).
-    3 degrees of freedom: 14.16 keeps 99.73% of consistent pairs (a 3-sigma gate)."""
-    idx = np.flatnonzero(keep)
-    if idx.size == 0:
-        return keep
-    i = np.asarray(pairs.i, np.int64).reshape(-1)[idx]
-    j = np.asarray(pairs.j, np.int64).reshape(-1)[idx]
-    obs = observations(detections)
-    var = (
-        np.stack(
-            [np.asarray(detections.sigma_uv, np.float64)] * 2
-            + [np.asarray(detections.sigma_depth, np.float64)],
-            axis=1,
-        )
-        ** 2
-    )
-    distance = np.asarray(pairs.distance, np.float64).reshape(-1, 3)[idx]
-    sigma_k = sigma_per_axis(pairs.sigma, len(keep))[idx]
+    S = diag(variance) (r, J_i, J_j from ``pair_residuals``). 3 degrees of freedom: 14.16
+    keeps 99.73% of consistent pairs (a 3-sigma gate). Pairs of non-finite or non-positive
+    vertex inputs are kept: refine's own checks turn those down."""
     with np.errstate(all="ignore"):
-        r, J_i, J_j = pair_residuals(P, obs[i], obs[j], distance)
+        r, J_i, J_j = pair_residuals(P, observed[i], observed[j], distance)
         assert J_i is not None and J_j is not None
-        C = np.einsum("mab,mb,mcb->mac", J_i, var[i], J_i)
-        C += np.einsum("mab,mb,mcb->mac", J_j, var[j], J_j)
+        C = (J_i * variance[i][:, None]) @ J_i.transpose(0, 2, 1)  # J S J^T
+        C += (J_j * variance[j][:, None]) @ J_j.transpose(0, 2, 1)
         C[:, np.arange(3), np.arange(3)] += sigma_k**2
         try:
             d2 = np.einsum("ma,ma->m", r, np.linalg.solve(C, r[:, :, None])[:, :, 0])
         except np.linalg.LinAlgError:
-            return keep
-    with np.errstate(invalid="ignore"):
-        sane = np.all(np.isfinite(obs) & np.isfinite(var), axis=1) & (obs[:, 2] > 0)
-        sane &= np.all(var > 0, axis=1)
-    out = keep.copy()
-    # pairs of bad vertex inputs are left to refine's own checks (it returns the input)
-    out[idx] = ~(d2 > chi2) | ~(sane[i] & sane[j])
-    return out
+            return np.ones(i.shape[0], dtype=bool)
+        sane = np.all(np.isfinite(observed) & np.isfinite(variance), axis=1)
+        sane &= (observed[:, 2] > 0) & np.all(variance > 0, axis=1)
+    return ~(d2 > chi2) | ~(sane[i] & sane[j])
 
 
 def build_graph(
@@ -151,24 +143,32 @@ def build_graph(
     With ``gate_chi2`` pairs implausible under the uncertainties are left out too
     (``gate_pairs``). Vertex observations are (center_uv, depth) with sigma_uv and
     sigma_depth; nothing is copied by reference, so the problem never writes into the
-    caller's arrays.
+    caller's arrays. ValueError if the pair arrays' lengths disagree.
     """
-    valid = valid_pair_mask(pairs, len(detections))
-    keep = valid if gate_chi2 is None else gate_pairs(detections, pairs, P, valid, gate_chi2)
-    i = np.asarray(pairs.i, np.int64).reshape(-1)[keep]
-    j = np.asarray(pairs.j, np.int64).reshape(-1)[keep]
+    i, j, distance, sigma_k = _pair_arrays(pairs)
+    valid = valid_pair_mask(i, j, distance, sigma_k, len(detections))
+    observed = observations(detections)
+    sigma_uv = np.asarray(detections.sigma_uv, np.float64).reshape(-1)
+    sigma_z = np.asarray(detections.sigma_depth, np.float64).reshape(-1)
+    keep = valid
+    if gate_chi2 is not None and valid.any():
+        variance = np.stack([sigma_uv, sigma_uv, sigma_z], axis=1) ** 2
+        keep = valid.copy()
+        keep[valid] = gate_pairs(
+            P, observed, variance, i[valid], j[valid], distance[valid], sigma_k[valid], gate_chi2
+        )
+    i, j = i[keep], j[keep]
     index = np.unique(np.concatenate([i, j]))
-    observed = observations(detections)[index]
     return PairGraph(
         P=np.array(P, dtype=np.float64),
         detection_index=index,
-        observed=observed,
-        sigma_uv=np.asarray(detections.sigma_uv, np.float64).reshape(-1)[index],
-        sigma_z=np.asarray(detections.sigma_depth, np.float64).reshape(-1)[index],
+        observed=observed[index],
+        sigma_uv=sigma_uv[index],
+        sigma_z=sigma_z[index],
         edge_i=np.searchsorted(index, i).astype(np.int64),
         edge_j=np.searchsorted(index, j).astype(np.int64),
-        distance=np.asarray(pairs.distance, np.float64).reshape(-1, 3)[keep],
-        sigma_k=sigma_per_axis(pairs.sigma, len(keep))[keep],
+        distance=distance[keep],
+        sigma_k=sigma_k[keep],
         dropped_pairs=int((~valid).sum()),
         gated_pairs=int((valid & ~keep).sum()),
     )
@@ -317,38 +317,33 @@ def solve_problem(problem: GraphProblem, options: pyceres.SolverOptions) -> Solv
     )
 
 
-def raw_jacobian(graph: PairGraph, vertices: FloatArray) -> FloatArray:
-    """Dense Jacobian (3M + 3V, 3V) of the unweighted residuals (pairs first, then vertices)."""
+def _pair_jacobian_dense(graph: PairGraph, vertices: FloatArray) -> FloatArray:
+    """Dense Jacobian (3M, 3V) of the unweighted pair residuals at ``vertices``."""
     V, M = graph.n_vertices, graph.n_edges
-    _, J_i, J_j = pair_residuals(
-        graph.P, vertices[graph.edge_i], vertices[graph.edge_j], graph.distance
-    )
-    _, J_loc = location_residuals(vertices, graph.observed)
-    J = np.zeros((M + V, 3, V, 3))
+    A = backprojection_matrix(graph.P)
+    ends = vertices[np.stack([graph.edge_i, graph.edge_j])]
+    J_ends = pair_jacobian(graph.P, A, pair_geometry(graph.P, A, ends))
+    J = np.zeros((M, 3, V, 3))
     rows = np.arange(M)
-    J[rows, :, graph.edge_i] = J_i  # edges join distinct vertices: no (row, vertex) repeats
-    J[rows, :, graph.edge_j] = J_j
-    J[M + np.arange(V), :, np.arange(V)] = J_loc
-    return J.reshape(3 * (M + V), 3 * V)
+    J[rows, :, graph.edge_i] = J_ends[0]  # edges join distinct vertices: no repeats
+    J[rows, :, graph.edge_j] = J_ends[1]
+    return J.reshape(3 * M, 3 * V)
 
 
 def posterior_covariance(graph: PairGraph, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Laplace covariance at ``vertices``: (J^T diag(1/sigma^2) J)^-1 of the raw residuals.
 
     Returns the per-vertex marginals (V, 3, 3) of (u, v, z) and of the 3D centre (x, y, z)
-    (eq. 2 propagated to first order). The priors keep the information matrix positive
+    (eq. 2 propagated to first order). The location residuals' Jacobian is -I, so their
+    part of the information is diag(1/sigma^2): the priors keep the matrix positive
     definite, so the inverse exists for any finite positive sigmas.
     """
-    J = raw_jacobian(graph, vertices)
-    sigma = np.concatenate(
-        [
-            graph.sigma_k.reshape(-1),
-            np.stack([graph.sigma_uv, graph.sigma_uv, graph.sigma_z], axis=1).reshape(-1),
-        ]
-    )
-    information = J.T @ (J / sigma[:, None] ** 2)
+    J = _pair_jacobian_dense(graph, vertices)
+    information = J.T @ (J / graph.sigma_k.reshape(-1, 1) ** 2)
+    prior_sigma = np.stack([graph.sigma_uv, graph.sigma_uv, graph.sigma_z], axis=1)
+    information[np.diag_indices_from(information)] += prior_sigma.reshape(-1) ** -2.0
     full = np.linalg.inv(information)
     V = graph.n_vertices
     blocks = full.reshape(V, 3, V, 3)[np.arange(V), :, np.arange(V)]  # (V, 3, 3)
-    blocks = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
-    return blocks, propagate_covariance(graph.P, vertices, blocks)
+    marginal = np.asarray(0.5 * (blocks + np.swapaxes(blocks, 1, 2)), dtype=np.float64)
+    return marginal, propagate_covariance(graph.P, vertices, marginal)

@@ -154,14 +154,20 @@ def refine(
     except Exception as exc:  # a solver error must never take the caller down
         return detections, _summary(graph, start, f"solver error: {exc!r}", attempted=True)
 
+    vertices, centre = result.vertices, np.zeros((0, 3))
     if not result.solution_usable:
         reason: str | None = f"solver failed: {result.message}"
+    elif not np.all(np.isfinite(vertices)):
+        reason = "solution is not finite"
+    elif np.any(vertices[:, 2] <= 0):
+        reason = "solution has z <= 0"
     else:
-        reason = _implausible(graph, result.vertices, options)
+        centre = _centres(graph, vertices)
+        reason = _too_far(graph, centre, options)
     sigma_location = np.zeros((0, 3))
     if reason is None:
         try:
-            _, cov_xyz = posterior_covariance(graph, result.vertices)
+            _, cov_xyz = posterior_covariance(graph, vertices)
             sigma_location = np.sqrt(np.diagonal(cov_xyz, axis1=1, axis2=2))
             if not np.all(np.isfinite(sigma_location)):
                 reason = "posterior covariance is not finite"
@@ -169,7 +175,7 @@ def refine(
             reason = f"posterior covariance failed: {exc}"
     if reason is not None:
         return detections, _summary(graph, start, reason, attempted=True, result=result)
-    refined = _apply(detections, graph, result.vertices, sigma_location)
+    refined = _apply(detections, graph, vertices, centre, sigma_location)
     return refined, _summary(graph, start, result.message, True, result, usable=True)
 
 
@@ -223,13 +229,9 @@ def _centres(graph: PairGraph, uvz: FloatArray) -> FloatArray:
     return backproject(graph.P, uvz[:, 0], uvz[:, 1], uvz[:, 2])  # eq. 2
 
 
-def _implausible(graph: PairGraph, vertices: FloatArray, options: RefineOptions) -> str | None:
-    """Why a solution must not be applied, or None."""
-    if not np.all(np.isfinite(vertices)):
-        return "solution is not finite"
-    if np.any(vertices[:, 2] <= 0):
-        return "solution has z <= 0"
-    shift = np.linalg.norm(_centres(graph, vertices) - _centres(graph, graph.observed), axis=1)
+def _too_far(graph: PairGraph, centre: FloatArray, options: RefineOptions) -> str | None:
+    """Why a solution whose vertices' 3D centres are ``centre`` moved implausibly, or None."""
+    shift = np.linalg.norm(centre - _centres(graph, graph.observed), axis=1)
     limit = (
         options.max_shift_m
         + options.max_shift_fraction * graph.observed[:, 2]
@@ -245,11 +247,15 @@ def _implausible(graph: PairGraph, vertices: FloatArray, options: RefineOptions)
 
 
 def _apply(
-    detections: Detections, graph: PairGraph, vertices: FloatArray, sigma_location: FloatArray
+    detections: Detections,
+    graph: PairGraph,
+    vertices: FloatArray,
+    centre: FloatArray,
+    sigma_location: FloatArray,
 ) -> Detections:
-    """New Detections with the vertices written in (fresh arrays; the input is untouched)."""
+    """New Detections with the vertices (3D ``centre``) written in (fresh arrays; the input is
+    untouched)."""
     idx = graph.detection_index
-    centre = _centres(graph, vertices)
     height = detections.dims[idx, 0]
     center_uv = np.array(detections.center_uv, dtype=np.float64, copy=True)
     depth = np.array(detections.depth, dtype=np.float64, copy=True)

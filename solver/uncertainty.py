@@ -12,35 +12,22 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 
-def backproject_jacobian_entries(
-    P: FloatArray, u: FloatArray, v: FloatArray, z: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """The non-constant entries (dx/du, dx/dv, dx/dz, dy/dv, dy/dz) of eq. 2's Jacobian, each
-    shaped like u; the others are dy/du = dz/du = dz/dv = 0 and dz/dz = 1.
-
-    With w = P22 z + P23 (the depth seen by this camera), y = (v w - P12 z - P13) / P11 and
-    x = (u w - P01 y - P02 z - P03) / P00.
-    """
-    w = z * P[2, 2] + P[2, 3]
-    dy_dv = w / P[1, 1]
-    dy_dz = (v * P[2, 2] - P[1, 2]) / P[1, 1]
-    dx_du = w / P[0, 0]
-    dx_dv = (-P[0, 1] / P[0, 0]) * dy_dv
-    dx_dz = (u * P[2, 2] - P[0, 1] * dy_dz - P[0, 2]) / P[0, 0]
-    return dx_du, dx_dv, dx_dz, dy_dv, dy_dz
-
-
 def backproject_jacobian(P: ArrayLike, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> FloatArray:
     """d(x, y, z) / d(u, v, z) of eq. 2 with the full 3x4 P, shape (N, 3, 3).
 
-    Rows are (x, y, z), columns (u, v, z) (entries: ``backproject_jacobian_entries``).
+    Rows are (x, y, z), columns (u, v, z). With w = P22 z + P23 (the depth seen by this
+    camera), y = (v w - P12 z - P13) / P11 and x = (u w - P01 y - P02 z - P03) / P00; the
+    entries dy/du, dz/du, dz/dv are 0 and dz/dz is 1.
     """
     P = np.asarray(P, dtype=np.float64)
     u, v, z = np.broadcast_arrays(*(np.atleast_1d(np.asarray(a, np.float64)) for a in (u, v, z)))
+    w = z * P[2, 2] + P[2, 3]
     J = np.zeros(u.shape + (3, 3))
-    (J[..., 0, 0], J[..., 0, 1], J[..., 0, 2], J[..., 1, 1], J[..., 1, 2]) = (
-        backproject_jacobian_entries(P, u, v, z)
-    )
+    J[..., 1, 1] = w / P[1, 1]
+    J[..., 1, 2] = (v * P[2, 2] - P[1, 2]) / P[1, 1]
+    J[..., 0, 0] = w / P[0, 0]
+    J[..., 0, 1] = (-P[0, 1] / P[0, 0]) * J[..., 1, 1]
+    J[..., 0, 2] = (u * P[2, 2] - P[0, 1] * J[..., 1, 2] - P[0, 2]) / P[0, 0]
     J[..., 2, 2] = 1.0
     return J
 

@@ -37,6 +37,19 @@ def test_backproject_inverts_project_with_fourth_column():
     assert shift == pytest.approx((45.75831 - 604.0814 * 4.981016e-03) / (10 + 4.981016e-03))
 
 
+def test_backprojection_matrix_is_backproject_in_one_product():
+    """The solver's linear form of eq. 2 agrees with backproject, skew and 4th column kept."""
+    P = P2.copy()
+    P[0, 1] = 0.7  # a skewed camera exercises every entry of A
+    rng = np.random.default_rng(1)
+    u, v, z = rng.uniform(0, 1242, 50), rng.uniform(0, 375, 50), rng.uniform(1, 80, 50)
+    w = P[2, 2] * z + P[2, 3]
+    features = np.column_stack([u * w, v * w, z, np.ones_like(z)])
+    np.testing.assert_allclose(
+        features @ g.backprojection_matrix(P), g.backproject(P, u, v, z), rtol=1e-12, atol=1e-9
+    )
+
+
 def test_alpha_rotation_round_trip_and_wrap():
     ry = np.array([0.01, 3.1, -3.1, 1.57])
     x = np.array([1.84, -5.0, 5.0, 0.0])

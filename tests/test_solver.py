@@ -198,16 +198,19 @@ def test_ceres_cost_jacobians_match_finite_differences(formulation):
     assert np.sum(r0**2) == pytest.approx(_objective(det, pairs, x0), rel=1e-12)
 
 
-def test_pair_cost_reuses_its_geometry_only_at_the_same_point():
+@pytest.mark.parametrize("robust_scale", [None, 2.0])
+def test_pair_cost_reuses_its_evaluation_only_at_the_same_point(robust_scale):
     """Ceres asks for the residuals at a trial step, then the Jacobian there: the cost keeps
-    the pair geometry between the two calls, and a call at any other point recomputes it."""
+    that point's geometry (and Cauchy factors) between the two calls, and a call at any other
+    point recomputes them."""
     _, det, pairs = _scene(4, n=6)
     graph = build_graph(det, pairs, P2)
 
     def cost():
         return PairDistanceCost(
-            P2, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [graph.n_vertices]
-        )
+            P2, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [graph.n_vertices],
+            robust_scale,
+        )  # fmt: skip
 
     x1 = graph.observed.copy()
     x2 = x1 + np.random.default_rng(0).normal(size=x1.shape) * [2.0, 2.0, 0.5]
