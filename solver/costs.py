@@ -139,13 +139,11 @@ def cauchy_edges(r: FloatArray, c2: FloatArray) -> tuple[FloatArray, CauchyCorre
     M = c2.shape[0]
     re = r.reshape(M, 3)
     s = np.einsum("ij,ij->i", re, re)
-    x = s / c2
-    small = x < 1e-8
-    safe = np.where(small, 1.0, x)
-    g = np.sqrt(np.where(small, 1.0 - 0.5 * x, np.log1p(safe) / safe))  # sqrt(rho(s) / s)
+    x = np.maximum(s / c2, 1e-300)  # log1p(x) / x is exact down to x -> 0, only 0 / 0 is not
+    g = np.sqrt(np.log1p(x) / x)  # sqrt(rho(s) / s)
     sqrt_rho1 = 1.0 / np.sqrt(1.0 + x)
-    # sqrt(rho') alpha / s; alpha -> x / 4 as x -> 0
-    beta = sqrt_rho1 * np.where(small, 0.25 / c2, (1.0 - sqrt_rho1 / g) / np.where(small, 1.0, s))
+    # sqrt(rho') alpha / s; alpha -> x / 4 as x -> 0, where 1 - sqrt(rho') / g cancels
+    beta = sqrt_rho1 * np.where(x < 1e-8, 0.25, (1.0 - sqrt_rho1 / g) / x) / c2
     return (g[:, None] * re).reshape(-1), CauchyCorrector(re, sqrt_rho1, beta)
 
 
@@ -246,7 +244,7 @@ class PairDistanceCost(pyceres.CostFunction):
         x = parameters[0] if len(parameters) == 1 else np.concatenate(parameters)
         want = jacobians is not None and any(j is not None for j in jacobians)
         r, J = self.weighted(x.reshape(-1, 3), want)
-        if not np.all(np.isfinite(r)):
+        if not np.isfinite(r).all():
             return False
         residuals[:] = r
         if jacobians is not None and J is not None:
