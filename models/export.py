@@ -59,7 +59,9 @@ def metadata(layout: Layout, state: dict) -> dict[str, str]:
             "down_ratio": str(layout.down_ratio),
             "network": json.dumps(state.get("network", {})),
             "variant": str(cfg.get("variant", "monopair")),
-            "training_data": json.dumps({k: data.get(k) for k in ("root", "split", "frames")}),
+            "training_data": json.dumps(
+                {k: data[k] for k in ("root", "split", "frames", "averaged_from") if k in data}
+            ),
             "training_focal": str(data.get("training_focal", 0.0)),
             "epochs": str(state.get("epoch", -1) + 1),
             "version": __version__,

@@ -83,6 +83,15 @@ def _export(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("models.export:run"))
 
 
+def _average(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "average", help="average fine-tunes of one checkpoint into one (needs the train extra)"
+    )
+    p.add_argument("out", help="output checkpoint (.pt), for monopair export")
+    p.add_argument("checkpoints", nargs="+", help="checkpoints written by monopair train")
+    p.set_defaults(handler=_lazy("models.average:run"))
+
+
 def _detect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("detect", help="3D detection on images or a KITTI-layout directory")
     p.add_argument("images", nargs="*", help="JPEG/PNG files (all seen by the same camera)")
@@ -268,6 +277,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _synth,
     _train,
     _export,
+    _average,
     _adapt_bn,
     _pseudo_label,
     _calibrate,

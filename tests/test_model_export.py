@@ -144,6 +144,57 @@ def test_exported_model_carries_layout_and_runs(smoke_run):
     assert np.all(out["depth"] > 0) and np.all(out["sigma_pair"] > 0)
 
 
+def test_average_of_fine_tunes_is_their_mean_and_exports(smoke_run, tmp_path):
+    """Two fine-tunes of one checkpoint average into one checkpoint whose weights are their
+    mean, which exports and records its ingredients; fine-tunes of different starting points
+    or a different network are refused with the reason."""
+    import torch
+
+    from models.average import average_checkpoints
+    from monopair.cli import main
+
+    run, _ = smoke_run
+    base = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    paths = []
+    for k in range(2):
+        generator = torch.Generator().manual_seed(k)
+        model = {
+            name: value + torch.randn(value.shape, generator=generator)
+            if value.is_floating_point()
+            else value
+            for name, value in base["model"].items()
+        }
+        data = base["data"] | {"init_from": "stage1.pt", "root": f"data/rendering_{k}"}
+        paths.append(tmp_path / f"fine_tune_{k}.pt")
+        torch.save(base | {"model": model, "data": data}, paths[-1])
+    out = tmp_path / "average.pt"
+    assert main(["average", str(out), *map(str, paths)]) == 0
+    averaged = torch.load(out, map_location="cpu", weights_only=False)
+    ingredients = [torch.load(p, map_location="cpu", weights_only=False)["model"] for p in paths]
+    for name, value in averaged["model"].items():
+        if value.is_floating_point():
+            expected = 0.5 * (ingredients[0][name] + ingredients[1][name])
+            torch.testing.assert_close(value, expected, msg=name)
+    roots = [entry["root"] for entry in averaged["data"]["averaged_from"]]
+    assert roots == ["data/rendering_0", "data/rendering_1"]
+    assert main(["export", str(out), str(tmp_path / "average.onnx")]) == 0
+    training_data = OnnxModel(tmp_path / "average.onnx").info.metadata["training_data"]
+    assert [e["root"] for e in json.loads(training_data)["averaged_from"]] == roots
+
+    other = torch.load(paths[1], map_location="cpu", weights_only=False)
+    other["data"]["init_from"] = "another_stage.pt"
+    torch.save(other, tmp_path / "other_start.pt")
+    with pytest.raises(ValueError, match="only fine-tunes of one checkpoint"):
+        average_checkpoints([paths[0], tmp_path / "other_start.pt"], tmp_path / "bad.pt")
+    other["data"]["init_from"] = "stage1.pt"
+    other["network"] = other["network"] | {"head_channels": 2 * other["network"]["head_channels"]}
+    torch.save(other, tmp_path / "other_network.pt")
+    with pytest.raises(ValueError, match="network"):
+        average_checkpoints([paths[0], tmp_path / "other_network.pt"], tmp_path / "bad.pt")
+    assert main(["average", str(tmp_path / "one.pt"), str(paths[0])]) == 2
+    assert not (tmp_path / "bad.pt").exists() and not (tmp_path / "one.pt").exists()
+
+
 def _rewrite_layout(src, dst, edit):
     proto = onnx.load(str(src))
     for prop in proto.metadata_props:

@@ -1,0 +1,77 @@
+"""``monopair average OUT CKPT CKPT [CKPT ...]``: the uniform weight average of fine-tunes
+that share one starting point (a "model soup", Wortsman et al., ICML 2022).
+
+Fine-tunes of one checkpoint on different renderings stay in one basin of the loss, so their
+mean is a network too, usually better than each (measured in the model card). Checkpoints
+from different starting points, layouts, networks or training cameras are refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from .network import NetworkConfig
+
+
+def _check_ingredients(paths: list[Path], states: list[dict]) -> None:
+    first, name = states[0], paths[0]
+    start = first["data"].get("init_from")
+    if start is None:
+        raise ValueError(f"{name}: no init_from; average fine-tunes of one checkpoint")
+    for path, state in zip(paths[1:], states[1:], strict=True):
+        if state["layout_hash"] != first["layout_hash"]:
+            raise ValueError(f"{path}: layout {state['layout_hash']} differs from {name}'s")
+        if NetworkConfig.from_dict(state["network"]) != NetworkConfig.from_dict(first["network"]):
+            raise ValueError(f"{path}: network {state['network']} differs from {name}'s")
+        if state["data"].get("init_from") != start:
+            raise ValueError(
+                f"{path}: started from {state['data'].get('init_from')}, {name} from {start}: "
+                "only fine-tunes of one checkpoint average into a working network"
+            )
+        focal, theirs = first["data"]["training_focal"], state["data"]["training_focal"]
+        if abs(theirs - focal) > 1e-6 * focal:
+            raise ValueError(f"{path}: training focal {theirs} differs from {name}'s {focal}")
+
+
+def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
+    """Write the mean of ``paths``' weights (floating tensors; integer buffers such as
+    BatchNorm's batch counter come from the first) as a checkpoint at ``out``; its ``data``
+    records the ingredients."""
+    ingredients = [Path(p) for p in paths]
+    if len(ingredients) < 2:
+        raise ValueError(f"average needs two or more checkpoints, got {len(ingredients)}")
+    states = [torch.load(p, map_location="cpu", weights_only=False) for p in ingredients]
+    _check_ingredients(ingredients, states)
+    first = states[0]
+    model = {
+        name: torch.stack([s["model"][name] for s in states]).mean(dim=0)
+        if value.is_floating_point()
+        else value
+        for name, value in first["model"].items()
+    }
+    data = dict(first["data"])
+    data["averaged_from"] = [
+        {
+            "checkpoint": str(path),
+            "root": state["data"].get("root"),
+            "more_data": [m["root"] for m in state["data"].get("more_data", [])],
+            "seed": state["train_config"].get("seed"),
+        }
+        for path, state in zip(ingredients, states, strict=True)
+    ]
+    state = dict(first, model=model, optimizer={}, data=data)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(out)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    out = average_checkpoints(args.checkpoints, args.out)
+    print(f"wrote {out}: the mean of {len(args.checkpoints)} checkpoints")
+    return 0
