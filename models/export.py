@@ -20,7 +20,7 @@ from torch import nn
 from monopair import __version__
 
 from .decode import PEAK_INDICES, PEAK_SCORES
-from .layout import Layout
+from .layout import MIRROR_AVERAGED, Layout
 from .network import MonoPairNet, activate, normalize
 from .train import load_network
 
@@ -28,14 +28,25 @@ METADATA_PREFIX = "monopair."
 
 
 class DeployModel(nn.Module):
-    """MonoPairNet with normalisation, activations and peak extraction folded in."""
+    """MonoPairNet with normalisation, activations and peak extraction folded in.
 
-    def __init__(self, net: MonoPairNet) -> None:
+    ``flip_test``: the network also sees the mirrored image (one batch of two), and the
+    ``MIRROR_AVERAGED`` branches are the mean of both, mirrored back, before the peaks are
+    taken; the other branches come from the image alone.
+    """
+
+    def __init__(self, net: MonoPairNet, flip_test: bool = False) -> None:
         super().__init__()
-        self.net, self.layout = net, net.layout
+        self.net, self.layout, self.flip_test = net, net.layout, flip_test
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        out = activate(self.net(normalize(image, self.layout)), self.layout)
+        batch = torch.cat([image, image.flip(-1)]) if self.flip_test else image
+        out = activate(self.net(normalize(batch, self.layout)), self.layout)
+        if self.flip_test:
+            out = {
+                name: 0.5 * (maps[:1] + maps[1:].flip(-1)) if name in MIRROR_AVERAGED else maps[:1]
+                for name, maps in out.items()
+            }
         heat = out["heatmap"]
         peaks = heat * (F.max_pool2d(heat, 3, stride=1, padding=1) == heat).to(heat.dtype)
         scores, indices = torch.topk(peaks.flatten(1), self.layout.max_objects, dim=1)
@@ -46,7 +57,7 @@ def output_names(layout: Layout) -> list[str]:
     return [b.name for b in layout.branches] + [PEAK_SCORES, PEAK_INDICES]
 
 
-def metadata(layout: Layout, state: dict) -> dict[str, str]:
+def metadata(layout: Layout, state: dict, flip_test: bool = False) -> dict[str, str]:
     data = state.get("data", {})
     cfg = state.get("train_config", {})
     return {
@@ -64,20 +75,26 @@ def metadata(layout: Layout, state: dict) -> dict[str, str]:
             ),
             "training_focal": str(data.get("training_focal", 0.0)),
             "epochs": str(state.get("epoch", -1) + 1),
+            "flip_test": json.dumps(flip_test),
             "version": __version__,
         }.items()
     }
 
 
 def export(
-    checkpoint: str | Path, out: str | Path, opset: int = 17, atol: float = 1e-3
+    checkpoint: str | Path,
+    out: str | Path,
+    opset: int = 17,
+    atol: float = 1e-3,
+    flip_test: bool = False,
 ) -> dict[str, float]:
-    """Export a checkpoint to ONNX; returns the max |ORT - torch| per output."""
+    """Export a checkpoint to ONNX (``flip_test``: see ``DeployModel``); returns the max
+    |ORT - torch| per output."""
     import onnx
     import onnxruntime as ort
 
     net, state = load_network(checkpoint)
-    model = DeployModel(net).eval()
+    model = DeployModel(net, flip_test).eval()
     layout = net.layout
     example = torch.randint(
         0, 255, (1, 3, layout.input_height, layout.input_width), dtype=torch.uint8
@@ -95,7 +112,7 @@ def export(
         dynamo=False,
     )
     proto = onnx.load(str(out))
-    for key, value in metadata(layout, state).items():
+    for key, value in metadata(layout, state, flip_test).items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     proto.producer_name = "monopair"
@@ -127,7 +144,7 @@ def export(
 
 
 def run(args: argparse.Namespace) -> int:
-    errors = export(args.checkpoint, args.out)
+    errors = export(args.checkpoint, args.out, flip_test=args.flip_test)
     worst = max(errors, key=errors.__getitem__)
     print(f"wrote {args.out}; ORT vs torch max error {errors[worst]:.2e} ({worst})")
     return 0

@@ -49,6 +49,24 @@ BRANCHES: tuple[Branch, ...] = (
     Branch("sigma_pair", 3, "exp", "pair"),  # sigma^k per axis of k^v, metres (issue 14)
 )
 
+# Branches whose maps of the mirrored image, mirrored back, predict the same quantity in each
+# cell: a flip-tested model (``monopair export --flip-test``) averages these over the image and
+# its mirror. Scores, sizes, depth, dimensions and the sigmas do not change under x -> -x, nor
+# does k^v (|R(gamma)(c_i - c_j)| per axis). The others come from the image alone: the mirror
+# negates the x offsets (and shifts them within the cell) and maps alpha to pi - alpha.
+MIRROR_AVERAGED = frozenset(
+    {
+        "heatmap",
+        "box_size",
+        "depth",
+        "dimensions",
+        "sigma_depth",
+        "sigma_offset_3d",
+        "pair_distance",
+        "sigma_pair",
+    }
+)
+
 # sigma_pair channels a model may have: 3 = one sigma per axis of k^v (the default, since the
 # pair head's error along the pair's z axis is ~3x its x error), 1 = the paper's scalar sigma^k.
 PAIR_SIGMA_CHANNELS = (1, 3)

@@ -58,6 +58,11 @@ class ModelInfo:
         return self.metadata.get("variant", "monopair")
 
     @property
+    def flip_test(self) -> bool:
+        """Whether the graph averages the image's and its mirror's maps (``DeployModel``)."""
+        return self.metadata.get("flip_test", "false") == "true"
+
+    @property
     def training_focal(self) -> float:
         return float(self.metadata.get("training_focal", "0") or 0)
 
@@ -222,6 +227,7 @@ def describe(info: ModelInfo) -> dict:
             for b in info.layout.branches
         ],
         "variant": info.variant,
+        "flip_test": info.flip_test,
         "refine_default": info.refine_default,
         "refinement": info.refinement,
         "sigma_scale": json.loads(info.sigma_scale.to_json()),

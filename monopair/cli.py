@@ -80,6 +80,11 @@ def _export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a checkpoint to ONNX (needs the train extra)")
     p.add_argument("checkpoint", help="a checkpoint written by monopair train (last.pt)")
     p.add_argument("out", help="output .onnx path")
+    p.add_argument(
+        "--flip-test",
+        action="store_true",
+        help="average the image's and its mirror's maps inside the graph (2x the inference)",
+    )
     p.set_defaults(handler=_lazy("models.export:run"))
 
 

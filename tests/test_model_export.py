@@ -195,6 +195,22 @@ def test_average_of_fine_tunes_is_their_mean_and_exports(smoke_run, tmp_path):
     assert not (tmp_path / "bad.pt").exists() and not (tmp_path / "one.pt").exists()
 
 
+def test_flip_tested_export_says_so_and_is_mirror_symmetric(smoke_run, tmp_path):
+    from models.runtime import describe
+    from monopair.cli import main
+
+    run, plain_path = smoke_run
+    path = tmp_path / "flip.onnx"
+    assert main(["export", str(run / "last.pt"), str(path), "--flip-test"]) == 0
+    model, plain = OnnxModel(path), OnnxModel(plain_path)
+    assert model.info.flip_test and describe(model.info)["flip_test"] is True
+    assert not plain.info.flip_test and describe(plain.info)["flip_test"] is False
+    image = np.random.default_rng(0).integers(0, 255, (1, 3, 96, 320), dtype=np.uint8)
+    heat = model.run(image)["heatmap"]
+    heat_of_mirror = model.run(np.ascontiguousarray(image[..., ::-1]))["heatmap"]
+    np.testing.assert_allclose(heat_of_mirror, heat[..., ::-1], atol=1e-5)
+
+
 def _rewrite_layout(src, dst, edit):
     proto = onnx.load(str(src))
     for prop in proto.metadata_props:
