@@ -38,6 +38,8 @@ from onnx import helper, numpy_helper
 from models.preprocess import letterbox_affine, to_network_input
 from models.runtime import OnnxModel
 
+TOP_LEVEL = re.compile(r"/[^/]+")  # node names of DeployModel's own ops (/Add_3, /Slice)
+
 
 @dataclass(frozen=True)
 class HeadChain:
@@ -274,7 +276,8 @@ def quantize_int8(
 
     With ``fuse`` the heads are fused first and their block-diagonal 1x1 becomes an integer
     GEMM with float output (``fuse_heads(pointwise_as_matmul=True)``); without, each head's
-    last conv stays fp32. Either way nothing after the heads' last layer is quantised.
+    last conv stays fp32. Either way nothing after the heads' last layer is quantised (nor the
+    graph's own ops before the network).
     Nodes whose names match a regular expression of ``keep_fp32`` stay fp32 too."""
     from onnxruntime.quantization import (
         CalibrationDataReader,
@@ -319,6 +322,12 @@ def quantize_int8(
             onnx.save(source, str(graph))
             exclude = final_head_convs(source)
         quant_pre_process(str(graph), str(prepared), skip_symbolic_shape=True)
+        # DeployModel's own ops (top-level names: normalisation, activations, the flip
+        # test's averaging, the peaks) act on the outputs: an int8 Add there would give the
+        # depth map 256 levels
+        exclude += [
+            n.name for n in onnx.load(str(prepared)).graph.node if TOP_LEVEL.fullmatch(n.name)
+        ]
         if keep_fp32:
             patterns = [re.compile(p) for p in keep_fp32]
             exclude += [

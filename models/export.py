@@ -131,8 +131,11 @@ def export(
             continue  # ties may order (and pick) differently; checked through the scores
         if name == PEAK_SCORES:
             # ORT's peaks must carry torch's heatmap values at ORT's indices: a near-flat
-            # heatmap (an untrained net) has ties whose max-pool winner may differ by 1 ulp
-            w = heat_torch[outputs[PEAK_INDICES].reshape(-1)].reshape(g.shape)
+            # heatmap (an untrained net) has ties whose max-pool winner may differ by 1 ulp,
+            # and with fewer peaks than K the rest are zeros at any cells
+            found = g.reshape(-1) > 0
+            at_ort = heat_torch[outputs[PEAK_INDICES].reshape(-1)]
+            w = np.where(found, at_ort, 0.0).reshape(g.shape)
         errors[name] = float(np.max(np.abs(g.astype(np.float64) - w.astype(np.float64))))
         scale = max(1.0, float(np.max(np.abs(w))))
         if errors[name] > atol * scale:

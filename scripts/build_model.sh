@@ -10,7 +10,9 @@ int8=models/weights/monopair_lite_int8.onnx
 py=.venv/bin/python
 real_args=()
 if [ -n "$real" ]; then real_args=(--real "$real"); fi
-.venv/bin/monopair export "$ckpt" "$fp32"
+# The flip test (the image and its mirror in one batch, mirror-invariant maps averaged) is in
+# the graph, so everything below is measured on what the service runs
+.venv/bin/monopair export "$ckpt" "$fp32" --flip-test
 # Sigma scales are fitted on one half of val and measured on the other (configs/splits):
 # train frames were fitted by the network, and scales fitted there are over-confident on
 # unseen frames (sigma_z: 76% raw coverage on train, 53% on val after a train-fitted scale).

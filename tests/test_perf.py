@@ -27,6 +27,7 @@ from bench.latency import (  # noqa: E402
     time_round_robin,
 )
 from bench.quantize import (  # noqa: E402
+    TOP_LEVEL,
     accuracy_verdict,
     calibration_batches,
     find_head_chains,
@@ -79,6 +80,16 @@ def tiny_model(tmp_path_factory):
     )
     path = root / "tiny.onnx"
     export(ckpt, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_flip_model(tiny_model):
+    """The same tiny network exported with the flip test in the graph."""
+    from models.export import export
+
+    path = tiny_model.parent / "tiny_flip.onnx"
+    export(tiny_model.parent / "tiny.pt", path, flip_test=True)
     return path
 
 
@@ -212,6 +223,31 @@ def test_int8_quantises_the_convs_but_not_the_regressions(tiny_model, scene_imag
     err = output_agreement(OnnxModel(tiny_model), model, batches)
     assert set(err) == {b.name for b in model.layout.branches}
     assert max(err.values()) < 0.25  # 8-bit activations: a few percent, not garbage
+
+
+@pytest.mark.parametrize("fuse", [True, False], ids=["fused", "unfused"])
+def test_int8_keeps_the_graphs_own_ops_float(tiny_flip_model, scene_images, tmp_path, fuse):
+    """The ops DeployModel adds around the network (the flip test's averaging of the output
+    maps among them) read float: an int8 Add there would quantise the depth map itself."""
+    int8_path = tmp_path / "int8_flip.onnx"
+    quantize_int8(tiny_flip_model, int8_path, scene_images, fuse=fuse)
+    proto = onnx.load(str(int8_path))
+    producers = {o: n for n in proto.graph.node for o in n.output}
+    own = [n for n in proto.graph.node if TOP_LEVEL.fullmatch(n.name)]
+    assert any(n.op_type == "Add" for n in own)  # the flip test's averaging is there
+    read_int8 = [
+        n.name
+        for n in own
+        for i in n.input
+        if i in producers and producers[i].op_type == "DequantizeLinear"
+    ]
+    assert not read_int8
+    model = OnnxModel(int8_path)
+    size = (model.layout.input_width, model.layout.input_height)
+    err = output_agreement(
+        OnnxModel(tiny_flip_model), model, list(calibration_batches(scene_images, size))
+    )
+    assert max(err.values()) < 0.25
 
 
 def test_int8_leaves_the_layers_it_is_told_to_keep_fp32(tiny_model, scene_images, tmp_path):
