@@ -21,6 +21,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from models.geometry import backprojection_matrix
 
+from .uncertainty import backprojection_jacobian
+
 FloatArray = NDArray[np.float64]
 _END_SIGN = np.array([[1.0], [-1.0]])  # t of dq/dc = t R + ... for the ends c_i, c_j
 
@@ -65,14 +67,12 @@ def pair_jacobian(P: FloatArray, A: FloatArray, g: PairGeometry) -> FloatArray:
     gamma depends on the variables: with h = dR/dgamma d = (-q_z, 0, q_x) and dgamma/dp =
     (p_z, 0, -p_x) / rho^2 = e / rho, e = (cos, 0, -sin), dq/dc = t R + h e^T / (2 rho)
     (t = +1 for c_i, -1 for c_j: rows of _END_SIGN). Then dr/ds = -sgn(q) (t R B +
-    h (e^T B) / (2 rho)) with B = dc/ds (eq. 2: columns w A_0, w A_1, P22 (u A_0 + v A_1) +
-    A_2, A's rows A_k); d|q|/dq = sgn(q), 0 at the kink q = 0. Both ends in one (2, M) pass:
-    small arrays, so the cost is the number of numpy calls.
+    h (e^T B) / (2 rho)) with B = dc/ds (eq. 2, ``backprojection_jacobian``); d|q|/dq =
+    sgn(q), 0 at the kink q = 0. Both ends in one (2, M) pass: small arrays, so the cost is
+    the number of numpy calls.
     """
     q, cos, sin = g.q, g.cos, g.sin
-    B = np.empty(g.ends.shape + (3,))  # (2, M, 3 xyz, 3 uvz)
-    B[..., :2] = g.w[..., None, None] * A[:2].T
-    B[..., 2] = (P[2, 2] * g.ends[..., :2]) @ A[:2] + A[2]
+    B = backprojection_jacobian(P, A, g.ends, g.w)  # (2, M, 3 xyz, 3 uvz)
     M = q.shape[0]
     R = np.zeros((M, 3, 3))
     R[:, 0, 0], R[:, 0, 2], R[:, 1, 1], R[:, 2, 0], R[:, 2, 2] = cos, -sin, 1.0, sin, cos

@@ -9,27 +9,30 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.geometry import backprojection_matrix
+
 FloatArray = NDArray[np.float64]
 
 
-def backproject_jacobian(P: ArrayLike, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> FloatArray:
-    """d(x, y, z) / d(u, v, z) of eq. 2 with the full 3x4 P, shape (N, 3, 3).
+def backprojection_jacobian(
+    P: FloatArray, A: FloatArray, uvz: FloatArray, w: FloatArray
+) -> FloatArray:
+    """d(x, y, z) / d(u, v, z) (..., 3, 3) of eq. 2 in its linear form c = (u w, v w, z, 1) A
+    (A = ``models.geometry.backprojection_matrix(P)``, ``w`` = P22 z + P23 of each ``uvz``):
+    columns w A_0, w A_1 and P22 (u A_0 + v A_1) + A_2 (A's rows A_k)."""
+    B = np.empty(uvz.shape + (3,))
+    B[..., :2] = w[..., None, None] * A[:2].T
+    B[..., 2] = (P[2, 2] * uvz[..., :2]) @ A[:2] + A[2]
+    return B
 
-    Rows are (x, y, z), columns (u, v, z). With w = P22 z + P23 (the depth seen by this
-    camera), y = (v w - P12 z - P13) / P11 and x = (u w - P01 y - P02 z - P03) / P00; the
-    entries dy/du, dz/du, dz/dv are 0 and dz/dz is 1.
-    """
+
+def backproject_jacobian(P: ArrayLike, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> FloatArray:
+    """d(x, y, z) / d(u, v, z) of eq. 2 with the full 3x4 P, shape (N, 3, 3): rows (x, y, z),
+    columns (u, v, z) (``backprojection_jacobian``)."""
     P = np.asarray(P, dtype=np.float64)
     u, v, z = np.broadcast_arrays(*(np.atleast_1d(np.asarray(a, np.float64)) for a in (u, v, z)))
-    w = z * P[2, 2] + P[2, 3]
-    J = np.zeros(u.shape + (3, 3))
-    J[..., 1, 1] = w / P[1, 1]
-    J[..., 1, 2] = (v * P[2, 2] - P[1, 2]) / P[1, 1]
-    J[..., 0, 0] = w / P[0, 0]
-    J[..., 0, 1] = (-P[0, 1] / P[0, 0]) * J[..., 1, 1]
-    J[..., 0, 2] = (u * P[2, 2] - P[0, 1] * J[..., 1, 2] - P[0, 2]) / P[0, 0]
-    J[..., 2, 2] = 1.0
-    return J
+    uvz = np.stack([u, v, z], axis=-1)
+    return backprojection_jacobian(P, backprojection_matrix(P), uvz, z * P[2, 2] + P[2, 3])
 
 
 def propagate_covariance(P: ArrayLike, uvz: ArrayLike, cov_uvz: ArrayLike) -> FloatArray:
