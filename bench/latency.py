@@ -54,7 +54,7 @@ from kitti.dataset import KittiDataset
 from models.decode import PEAK_INDICES, PEAK_SCORES, decode
 from models.layout import Layout
 from models.preprocess import letterbox_affine, to_network_input
-from models.runtime import DEFAULT_MODEL, OnnxModel, RuntimeOptions
+from models.runtime import FP32_MODEL, OnnxModel, RuntimeOptions
 from models.types import Calibration, Detections, PairConstraints
 from monopair.images import decode_image
 from monopair.pipeline import DetectionResult, Detector, PipelineOptions, with_location_sigma
@@ -895,7 +895,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--split", default="val")
     parser.add_argument("--frames", type=int, default=40, help="distinct frames, cycled")
     parser.add_argument("--repeats", type=int, default=200, help="timed calls per variant")
-    parser.add_argument("--model", default=str(DEFAULT_MODEL), help="fp32 ONNX export")
+    parser.add_argument("--model", default=str(FP32_MODEL), help="fp32 ONNX export")
     parser.add_argument("--int8", default=None, help="int8 QDQ model (bench.quantize)")
     parser.add_argument(
         "--checkpoint", default=str(DEFAULT_CHECKPOINT), help="weights for PyTorch eager"

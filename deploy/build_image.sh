@@ -120,13 +120,15 @@ make_context() {
         | tar --null -T - -cf -) | tar -C "$context" -xf -
     mkdir -p "$context/deploy/wheelhouse"
     cp "$wheelhouse"/*.whl "$context/deploy/wheelhouse/"
+    # the file models.runtime.DEFAULT_MODEL names (the Dockerfile asserts it is there)
+    default_model=models/weights/monopair_lite_int8.onnx
     if [ -n "$model" ]; then
         log "context: default model <- $model"
         mkdir -p "$context/models/weights"
-        cp "$model" "$context/models/weights/monopair_lite.onnx"
+        cp "$model" "$context/$default_model"
     fi
-    if [ ! -f "$context/models/weights/monopair_lite.onnx" ]; then
-        echo "no default model at models/weights/monopair_lite.onnx (pass --model FILE)" >&2
+    if [ ! -f "$context/$default_model" ]; then
+        echo "no default model at $default_model (pass --model FILE)" >&2
         exit 1
     fi
 }

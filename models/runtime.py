@@ -18,7 +18,12 @@ from .decode import DEFAULT_SCORE_THRESHOLD, SigmaScale
 from .layout import Layout, LayoutMismatch, check_compatible
 
 METADATA_PREFIX = "monopair."
-DEFAULT_MODEL = Path(__file__).parent / "weights" / "monopair_lite.onnx"
+FP32_MODEL = Path(__file__).parent / "weights" / "monopair_lite.onnx"
+INT8_MODEL = FP32_MODEL.with_name("monopair_lite_int8.onnx")
+# Served by default: the int8 model (bench.quantize of FP32_MODEL, same metadata) meets the
+# 60 ms HTTP median on 2 cores with the flip test in the graph; the fp32 one does not, and
+# int8 loses no AP against it (models/weights/MODEL_CARD.md, docs/performance.md).
+DEFAULT_MODEL = INT8_MODEL
 
 
 class ModelError(RuntimeError):

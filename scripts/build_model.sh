@@ -25,8 +25,9 @@ if [ -n "$real" ]; then real_args=(--real "$real"); fi
 # with only those fp32, stage 7 lost 1.04 3D@0.5 (refinement off), with 0-4 fp32 none
 $py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8" \
     --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-4]/'
+# The int8 model is the one served (models.runtime.DEFAULT_MODEL): the full val is its
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
-    --json docs/accuracy.json | tee runs/accuracy_fp32.md
-$py -m bench.accuracy --data "$data" --limit 800 --json runs/fp32_800.json > /dev/null
+    --model "$int8" --json docs/accuracy.json | tee runs/accuracy_int8.md
+$py -m bench.accuracy --data "$data" --limit 800 --model "$fp32" --json runs/fp32_800.json > /dev/null
 $py -m bench.accuracy --data "$data" --limit 800 --model "$int8" --json runs/int8_800.json > /dev/null
 $py -m bench.quantize --verdict runs/fp32_800.json runs/int8_800.json || true

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
+from models.runtime import DEFAULT_MODEL
 from monopair import cli
 from monopair.loadtest import (
     Sample,
@@ -32,7 +33,6 @@ from monopair.loadtest import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_MODEL = REPO / "models" / "weights" / "monopair_lite.onnx"
 
 
 # ----------------------------------------------------------------------------- target

@@ -429,12 +429,11 @@ def test_block_timing_runs_each_variant_in_blocks_of_consecutive_calls():
 
 
 def test_committed_int8_model_is_quantised_from_the_committed_fp32_model():
-    from models.runtime import DEFAULT_MODEL
+    from models.runtime import FP32_MODEL, INT8_MODEL
 
-    int8_path = DEFAULT_MODEL.with_name("monopair_lite_int8.onnx")
-    if not (DEFAULT_MODEL.is_file() and int8_path.is_file()):
-        pytest.skip("the default fp32 or int8 model is not committed")
-    fp32, int8 = OnnxModel(DEFAULT_MODEL), OnnxModel(int8_path)
+    if not (FP32_MODEL.is_file() and INT8_MODEL.is_file()):
+        pytest.skip("the fp32 or int8 model is not committed")
+    fp32, int8 = OnnxModel(FP32_MODEL), OnnxModel(INT8_MODEL)
     provenance = json.loads(int8.info.metadata["quantization"])
     # a retrained fp32 model needs a new int8 one: python -m bench.quantize (docs/performance.md)
     assert provenance["source_sha256"] == fp32.info.sha256
