@@ -20,19 +20,38 @@ from torch import nn
 from monopair import __version__
 
 from .decode import PEAK_INDICES, PEAK_SCORES
-from .layout import MIRROR_AVERAGED, Layout
+from .layout import MIRROR_NEGATED, MIRROR_X_POSITION, Layout
 from .network import MonoPairNet, activate, normalize
 from .train import load_network
 
 METADATA_PREFIX = "monopair."
 
 
+def mirror_back(name: str, maps: torch.Tensor, layout: Layout) -> torch.Tensor:
+    """Branch ``name``'s maps of the mirrored image as predictions for the image itself.
+
+    Flipped back left-right, then (``models.layout``'s mirror rules): x positions within a
+    cell x -> (W_in - 1) / d - (W_out - 1) - x (input pixel j mirrors to W_in - 1 - j); the
+    MultiBin residual sines negated; the invariant branches as they are.
+    """
+    maps = maps.flip(-1)
+    if name in MIRROR_X_POSITION:
+        d = layout.down_ratio
+        edge = (layout.input_width - 1) / d - (layout.output_width - 1)
+        maps = torch.cat([edge - maps[:, :1], maps[:, 1:]], dim=1)
+    if name in MIRROR_NEGATED:
+        sign = torch.ones(maps.shape[1], dtype=maps.dtype)
+        sign[list(MIRROR_NEGATED[name])] = -1.0
+        maps = maps * sign.view(1, -1, 1, 1)
+    return maps
+
+
 class DeployModel(nn.Module):
     """MonoPairNet with normalisation, activations and peak extraction folded in.
 
-    ``flip_test``: the network also sees the mirrored image (one batch of two), and the
-    ``MIRROR_AVERAGED`` branches are the mean of both, mirrored back, before the peaks are
-    taken; the other branches come from the image alone.
+    ``flip_test``: the network also sees the mirrored image (one batch of two), and every
+    branch is the mean of the image's maps and the mirror's brought back by ``mirror_back``,
+    before the peaks are taken.
     """
 
     def __init__(self, net: MonoPairNet, flip_test: bool = False) -> None:
@@ -44,7 +63,7 @@ class DeployModel(nn.Module):
         out = activate(self.net(normalize(batch, self.layout)), self.layout)
         if self.flip_test:
             out = {
-                name: 0.5 * (maps[:1] + maps[1:].flip(-1)) if name in MIRROR_AVERAGED else maps[:1]
+                name: 0.5 * (maps[:1] + mirror_back(name, maps[1:], self.layout))
                 for name, maps in out.items()
             }
         heat = out["heatmap"]

@@ -49,23 +49,15 @@ BRANCHES: tuple[Branch, ...] = (
     Branch("sigma_pair", 3, "exp", "pair"),  # sigma^k per axis of k^v, metres (issue 14)
 )
 
-# Branches whose maps of the mirrored image, mirrored back, predict the same quantity in each
-# cell: a flip-tested model (``monopair export --flip-test``) averages these over the image and
-# its mirror. Scores, sizes, depth, dimensions and the sigmas do not change under x -> -x, nor
-# does k^v (|R(gamma)(c_i - c_j)| per axis). The others come from the image alone: the mirror
-# negates the x offsets (and shifts them within the cell) and maps alpha to pi - alpha.
-MIRROR_AVERAGED = frozenset(
-    {
-        "heatmap",
-        "box_size",
-        "depth",
-        "dimensions",
-        "sigma_depth",
-        "sigma_offset_3d",
-        "pair_distance",
-        "sigma_pair",
-    }
-)
+# How a flip-tested model (``monopair export --flip-test``) reads the mirrored image's maps,
+# flipped back left-right, as predictions for the image (training flips too, paper section
+# 4.1, with u' = W - 1 - u). Scores, sizes, depth, dimensions, the sigmas and k^v
+# (|R(gamma)(c_i - c_j)| per axis) do not change under x -> -x. These do:
+# - channel 0 of the offsets is an x position in the cell, which the mirror reflects;
+MIRROR_X_POSITION = frozenset({"offset_2d", "offset_3d"})
+# - alpha -> pi - alpha keeps each MultiBin bin (centres -pi/2, pi/2) and negates its
+#   residual: the channels of the residuals' sines change sign (targets.decode_orientation).
+MIRROR_NEGATED: dict[str, tuple[int, ...]] = {"orientation": (2, 6)}
 
 # sigma_pair channels a model may have: 3 = one sigma per axis of k^v (the default, since the
 # pair head's error along the pair's z axis is ~3x its x error), 1 = the paper's scalar sigma^k.

@@ -52,11 +52,12 @@ def test_backbone_stride_4_and_plain_onnx(cfg, tmp_path):
     np.testing.assert_allclose(got[heat], want[heat].numpy(), atol=1e-4)
 
 
-def test_flip_test_averages_the_mirror_invariant_maps_only():
-    """A flip-tested graph gives, for the MIRROR_AVERAGED branches, the mean of the image's
-    and its mirror's maps (mirrored back), so a mirrored image gives them mirrored; the other
-    branches are the image's own; the peaks are taken on the averaged heatmap."""
-    from models.layout import MIRROR_AVERAGED
+def test_flip_test_averages_every_branch_with_the_mirror_brought_back():
+    """A flip-tested graph gives, for every branch, the mean of the image's maps and the
+    mirror's brought back by ``mirror_back`` (test_targets checks those rules against the
+    training flip), so a mirrored image gives the invariant branches mirrored; the peaks are
+    taken on the averaged heatmap."""
+    from models.export import mirror_back
 
     layout = Layout(input_height=64, input_width=192)
     net = MonoPairNet(layout, NetworkConfig(head_channels=32)).eval()
@@ -66,15 +67,12 @@ def test_flip_test_averages_the_mirror_invariant_maps_only():
     with torch.no_grad():
         own, mirror = plain(image), plain(image.flip(-1))
         both, both_of_mirror = flipped(image), flipped(image.flip(-1))
-    assert MIRROR_AVERAGED.issubset(b.name for b in layout.branches)
     for branch in layout.branches:
         k = names.index(branch.name)
-        if branch.name in MIRROR_AVERAGED:
-            expected = 0.5 * (own[k] + mirror[k].flip(-1))
-            torch.testing.assert_close(both_of_mirror[k], both[k].flip(-1))
-        else:
-            expected = own[k]
+        expected = 0.5 * (own[k] + mirror_back(branch.name, mirror[k], layout))
         torch.testing.assert_close(both[k], expected, msg=branch.name)
+        if branch.name in ("heatmap", "depth", "dimensions", "pair_distance"):
+            torch.testing.assert_close(both_of_mirror[k], both[k].flip(-1))
     heat = both[names.index("heatmap")].flatten()
     scores, indices = both[names.index("peak_scores")], both[names.index("peak_indices")]
     torch.testing.assert_close(heat[indices.flatten()], scores.flatten())

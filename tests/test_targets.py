@@ -163,3 +163,32 @@ def test_find_peaks_picks_local_maxima(k):
     if k > 1:
         assert scores[1] == pytest.approx(0.8) and idx[1] == 2 * 100 + 77
         assert 0.5 not in scores  # suppressed by its neighbour
+
+
+def test_flip_test_mirror_rules_undo_the_training_flip():
+    """The mirrored frame's targets, brought back by the flip test's rules (export.mirror_back:
+    x positions reflected within the cell, MultiBin sines negated), decode to the frame's own
+    boxes, so averaging them with the image's maps averages predictions of the same boxes."""
+    torch = pytest.importorskip("torch")
+    from models.export import mirror_back
+
+    objs = scene()
+    flipped, P_f = flip_horizontal(objs, P_IN, W_IN)
+    mirror = {
+        name: mirror_back(name, torch.from_numpy(np.ascontiguousarray(maps)), LAYOUT).numpy()
+        for name, maps in outputs_from_targets(encode(flipped, P_f, LAYOUT)).items()
+    }
+    dets, _ = decode(
+        mirror,
+        LAYOUT,
+        Calibration(P_IN),
+        np.eye(3),
+        (W_IN, H_IN),
+        DecodeConfig(score_threshold=0.5),
+    )
+    order, truth = np.argsort(dets.location[:, 2]), np.argsort(objs.location[:, 2])
+    np.testing.assert_allclose(dets.bbox[order], objs.bbox[truth], atol=1e-3)
+    np.testing.assert_allclose(dets.location[order], objs.location[truth], atol=1e-4)
+    np.testing.assert_allclose(
+        geometry.wrap_angle(dets.alpha[order] - objs.alpha[truth]), 0, atol=1e-5
+    )
