@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 from typing import Any
 
 from .settings import ServiceSettings
@@ -89,5 +90,9 @@ def serve(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(args)
     configure_logging(settings.log_level)
-    uvicorn.Server(uvicorn_config(create_app(settings), settings)).run()
+    app = create_app(settings)
+    # a native crash (ONNX Runtime, OpenCV, Ceres) prints every thread's Python stack first;
+    # armed after create_app, whose imports (pyceres) install their own handler
+    faulthandler.enable(all_threads=True)
+    uvicorn.Server(uvicorn_config(app, settings)).run()
     return 0
