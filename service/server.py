@@ -81,6 +81,15 @@ def uvicorn_config(app: Any, settings: ServiceSettings, **overrides: Any) -> Any
     return uvicorn.Config(app, **(options | overrides))
 
 
+def arm_crash_traces() -> None:
+    """A native crash (SIGSEGV, SIGABRT, ... in ONNX Runtime, OpenCV or Ceres) prints every
+    thread's Python stack, then hands the signal on to the handler installed before (glog's,
+    which pyceres' import installs over Python's own and which prints the native trace)."""
+    if faulthandler.is_enabled():  # enable() alone would keep whatever replaced it since
+        faulthandler.disable()
+    faulthandler.enable(all_threads=True)
+
+
 def serve(args: argparse.Namespace) -> int:
     """Start uvicorn on the app; SIGTERM / Ctrl-C drain in-flight requests, then exit."""
     import uvicorn
@@ -91,8 +100,6 @@ def serve(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     configure_logging(settings.log_level)
     app = create_app(settings)
-    # a native crash (ONNX Runtime, OpenCV, Ceres) prints every thread's Python stack first;
-    # armed after create_app, whose imports (pyceres) install their own handler
-    faulthandler.enable(all_threads=True)
+    arm_crash_traces()  # after create_app, whose imports (pyceres) install their own handler
     uvicorn.Server(uvicorn_config(app, settings)).run()
     return 0

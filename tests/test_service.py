@@ -1152,3 +1152,28 @@ def test_detect_alias_and_query_options(client: httpx.Client, frame_png: bytes) 
     paths = client.get("/openapi.json").json()["paths"]
     params = {p["name"] for p in paths["/detect"]["post"]["parameters"]}
     assert {"format", "refine", "render", "score_threshold"} <= params
+
+
+@pytest.mark.parametrize("armed", [True, False])
+def test_a_native_crash_in_the_server_process_names_its_python_line(armed):
+    """pyceres' import (with the solver) replaces Python's fatal-signal handler with glog's,
+    which prints only a native trace, even under -X faulthandler. ``monopair serve`` calls
+    ``arm_crash_traces`` after building the app, so a native crash (here an abort) names the
+    Python line it happened in."""
+    code = (
+        "import os, solver\n"
+        "from service.server import arm_crash_traces\n"
+        f"if {armed}: arm_crash_traces()\n"
+        "def crash():\n"
+        "    os.abort()\n"
+        "crash()\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-X", "faulthandler", "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert done.returncode != 0
+    assert ("line 5 in crash" in done.stderr) is armed, done.stderr[-2000:]

@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from dataclasses import fields, replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -587,24 +583,3 @@ def test_pair_sigma_factor_per_axis_widens_only_its_axis():
     reference, _ = refine(det, wider, CALIB, PLAIN)
     np.testing.assert_allclose(_vertices(discounted), _vertices(reference), rtol=1e-9, atol=1e-9)
     assert RefineOptions(pair_sigma_factor=3.0).pair_sigma_factor == (3.0, 3.0, 3.0)
-
-
-@pytest.mark.parametrize("faulthandler_on", [True, False])
-def test_a_native_crash_after_importing_the_solver_still_shows_the_python_stack(faulthandler_on):
-    """pyceres' import replaces Python's fatal-signal handler with glog's; the solver package
-    re-arms faulthandler where it was on, so a native crash (here an abort) names the Python
-    line it happened in. Where it was off, it stays off and glog's native trace is printed."""
-    code = "import os, solver\ndef crash():\n    os.abort()\ncrash()\n"
-    flags = ["-X", "faulthandler"] if faulthandler_on else []
-    done = subprocess.run(
-        [sys.executable, *flags, "-c", code],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=Path(__file__).resolve().parents[1],
-        env={**os.environ, "PYTHONFAULTHANDLER": ""},
-    )
-    assert done.returncode != 0
-    assert ("line 3 in crash" in done.stderr) is faulthandler_on, done.stderr[-2000:]
-    if not faulthandler_on:
-        assert "SIGABRT" in done.stderr  # glog's handler
