@@ -190,20 +190,32 @@ class GraphProblem:
 
     def evaluate(self, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Weighted residuals (R,) and dense Jacobian (R, 3V) of all terms at ``vertices``,
-        each term evaluated by Ceres through its CostFunction (the blocks are not changed)."""
+        in the order they were added, as Ceres evaluates them for the solver
+        (``Problem::Evaluate``; the blocks are restored afterwards).
+
+        Not through pyceres' ``CostFunction.evaluate``: called in a loop after the service
+        tests it aborted the process in 3 of 4 runs (``corrupted size vs. prev_size``, once
+        after returning wrong residuals). Its wrapper of a Python cost keeps views of the
+        caller's buffers between calls and decides to rebuild them by comparing the
+        parameter pointer array's address with the first block's data, a suspect, not a
+        proven, cause."""
         x = np.asarray(vertices, dtype=np.float64).reshape(-1)
-        size = [b.size for b in self.blocks]
-        start = np.cumsum([0, *size])
-        values = [x[start[b] : start[b + 1]].copy() for b in range(len(self.blocks))]
-        residuals, rows = [], []
-        for cost, block_ids in self.terms:
-            r, jacobians = cost.evaluate(*(values[b] for b in block_ids))
-            J = np.zeros((r.size, x.size))
-            for b, Jb in zip(block_ids, jacobians, strict=True):
-                J[:, start[b] : start[b + 1]] = Jb
-            residuals.append(r.reshape(-1))
-            rows.append(J)
-        return np.concatenate(residuals), np.concatenate(rows)
+        saved = [block.copy() for block in self.blocks]
+        start = np.cumsum([0, *(block.size for block in self.blocks)])
+        try:
+            for b, block in enumerate(self.blocks):
+                block[:] = x[start[b] : start[b + 1]]
+            # the Jacobian first: a Python cost's first call must come with Jacobians
+            crs = self.problem.evaluate_jacobian()
+            residuals = np.asarray(self.problem.evaluate_residuals(), dtype=np.float64)
+        finally:
+            for block, old in zip(self.blocks, saved, strict=True):
+                block[:] = old
+        rows, cols, values = (np.asarray(a) for a in (crs.rows, crs.cols, crs.values))
+        jacobian = np.zeros((crs.num_rows, crs.num_cols))
+        row_of = np.repeat(np.arange(crs.num_rows), np.diff(rows))
+        jacobian[row_of, cols] = values
+        return residuals, jacobian
 
 
 def build_problem(
