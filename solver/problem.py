@@ -177,7 +177,11 @@ def build_graph(
 @dataclass
 class GraphProblem:
     """A Ceres problem, the parameter blocks that hold the vertices (in vertex order) and its
-    residual terms as (cost, indices of the blocks it reads), in the order they were added."""
+    residual terms as (cost, indices of the blocks it reads), in the order they were added.
+
+    Nothing reads ``terms`` since ``evaluate`` goes through ``Problem::Evaluate``; it stays as
+    the Python references that keep every cost (Python subclasses of pyceres' trampoline
+    among them) alive as long as the problem that points at them."""
 
     problem: pyceres.Problem
     blocks: list[FloatArray]

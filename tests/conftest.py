@@ -4,7 +4,7 @@ from pathlib import Path
 # Imported before pytest's faulthandler plugin arms (conftests load before pytest_configure):
 # pyceres' import installs glog's fatal-signal handler, and a handler installed after
 # faulthandler's would replace it. In this order a native crash prints every thread's
-# Python stack (faulthandler), then glog's native trace.
+# Python stack (checked with an os.abort() test; glog's native trace did not follow there).
 import pyceres  # noqa: F401
 import pytest
 
