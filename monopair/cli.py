@@ -97,6 +97,23 @@ def _average(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("models.average:run"))
 
 
+def _recover(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "recover",
+        help="a training checkpoint from an exported ONNX model (needs the train extra)",
+    )
+    p.add_argument("model", help="an fp32 ONNX file written by monopair export")
+    p.add_argument("--out", required=True, help="output checkpoint (.pt), for init_from")
+    p.add_argument(
+        "--frames",
+        default=None,
+        help="folder of training images whose conv outputs give the BatchNorm statistics "
+        "(without: identity BatchNorms, exact in eval mode only)",
+    )
+    p.add_argument("--limit", type=int, default=64, help="use the first N images of --frames")
+    p.set_defaults(handler=_lazy("models.recover:run"))
+
+
 def _detect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("detect", help="3D detection on images or a KITTI-layout directory")
     p.add_argument("images", nargs="*", help="JPEG/PNG files (all seen by the same camera)")
@@ -283,6 +300,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _train,
     _export,
     _average,
+    _recover,
     _adapt_bn,
     _pseudo_label,
     _calibrate,

@@ -246,3 +246,61 @@ def test_runtime_and_pipeline_never_import_torch():
     code = "import sys, monopair.pipeline, models.runtime, models.decode, solver.refine; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_recovered_checkpoint_exports_back_to_the_same_model(smoke_run, tmp_path):
+    """export -> recover -> export: the shipped file is enough to start a new stage from."""
+    import torch
+
+    from models.recover import recover_network
+    from models.train import init_weights, load_network
+    from monopair.cli import main
+
+    run, plain_path = smoke_run
+    flip = tmp_path / "flip.onnx"
+    assert main(["export", str(run / "last.pt"), str(flip), "--flip-test"]) == 0
+    ckpt, again = tmp_path / "recovered.pt", tmp_path / "again.onnx"
+    assert main(["recover", str(flip), "--out", str(ckpt)]) == 0
+    assert main(["export", str(ckpt), str(again), "--flip-test"]) == 0
+    image = np.random.default_rng(1).integers(0, 255, (1, 3, 96, 320), dtype=np.uint8)
+    want, got = OnnxModel(flip).run(image), OnnxModel(again).run(image)
+    for branch in Layout(input_height=96, input_width=320).branches:
+        np.testing.assert_allclose(got[branch.name], want[branch.name], rtol=1e-4, atol=1e-4)
+    assert OnnxModel(again).info.metadata["network"] == OnnxModel(flip).info.metadata["network"]
+    net, state = load_network(ckpt)
+    assert state["data"]["recovered_from"]["model"] == "flip.onnx"
+    init_weights(net, ckpt)  # a later stage's init_from accepts it
+
+    # With BatchNorm statistics measured on frames, a training-mode pass over those frames
+    # (batch statistics) stays close to the eval output, so training resumes where it was.
+    frames = torch.from_numpy(image).repeat(4, 1, 1, 1)
+    frames[1:] = torch.from_numpy(np.random.default_rng(2).integers(0, 255, (3, 3, 96, 320)))
+    net, _ = recover_network(plain_path, frames)
+    from models.network import normalize
+
+    with torch.no_grad():
+        x = normalize(frames, net.layout)
+        evaluated = net.eval().backbone(x)
+        trained = net.train().backbone(x)
+        identity, _ = recover_network(plain_path)
+        untouched = identity.train().backbone(x)
+    scale = float(evaluated.abs().max())
+    assert float((trained - evaluated).abs().max()) < 1e-3 * scale
+    assert float((untouched - evaluated).abs().max()) > 1e-2 * scale  # what the statistics fix
+
+
+def test_recovery_refuses_a_model_its_metadata_does_not_describe(smoke_run, tmp_path):
+    from models.recover import RecoveryError, recover
+
+    _, model_path = smoke_run
+    proto = onnx.load(str(model_path))
+    for prop in proto.metadata_props:
+        if prop.key == "monopair.network":
+            network = json.loads(prop.value)
+            network["blocks"] = [2, 1, 1, 1]
+            prop.value = json.dumps(network)
+    bad = tmp_path / "other_network.onnx"
+    onnx.save(proto, str(bad))
+    with pytest.raises(RecoveryError, match="convs in the graph"):
+        recover(bad, tmp_path / "x.pt")
+    assert not (tmp_path / "x.pt").exists()
