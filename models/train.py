@@ -167,6 +167,13 @@ def init_weights(net: MonoPairNet, checkpoint: str | Path) -> None:
             f"{checkpoint}: network {theirs} differs from this run's {net.cfg} "
             "(only frozen_blocks may change between stages)"
         )
+    recovered = state.get("data", {}).get("recovered_from")
+    if recovered is not None and not recovered.get("batchnorm_statistics_frames"):
+        raise ValueError(
+            f"{checkpoint}: recovered from {recovered.get('model')} without --frames, so its "
+            "BatchNorms hold no statistics and training-mode batches would renormalise every "
+            "layer; recover it again with --frames (training images)"
+        )
     net.load_state_dict(state["model"])
 
 

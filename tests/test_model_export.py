@@ -269,7 +269,11 @@ def test_recovered_checkpoint_exports_back_to_the_same_model(smoke_run, tmp_path
     assert OnnxModel(again).info.metadata["network"] == OnnxModel(flip).info.metadata["network"]
     net, state = load_network(ckpt)
     assert state["data"]["recovered_from"]["model"] == "flip.onnx"
-    init_weights(net, ckpt)  # a later stage's init_from accepts it
+    with pytest.raises(ValueError, match="without --frames"):
+        init_weights(net, ckpt)  # identity BatchNorms would break a training-mode pass
+    frames_dir = run.parent / "data" / "training" / "image_2"
+    assert main(["recover", str(flip), "--out", str(ckpt), "--frames", str(frames_dir)]) == 0
+    init_weights(net, ckpt)  # with statistics, a later stage's init_from accepts it
 
     # With BatchNorm statistics measured on frames, a training-mode pass over those frames
     # (batch statistics) stays close to the eval output, so training resumes where it was.
