@@ -1,7 +1,8 @@
 """``monopair train``: Adam training of MonoPairNet on a KITTI-layout directory.
 
 Checkpoints (every epoch, with resume) carry the layout JSON and hash, the network config
-and the training config; the log is CSV. On CPU, bf16 autocast uses the AMX units.
+and the training config; the log is CSV. On CPU, bf16 autocast pays only where the AMX units
+are (without them fp32 is faster: ``train`` warns).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import argparse
 import csv
 import json
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -194,6 +196,12 @@ def train(
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.type == "cpu":
         torch.set_num_threads(max(1, torch.get_num_threads()))
+        if cfg.bf16 and "AMX" not in torch.backends.cpu.get_cpu_capability():
+            warnings.warn(
+                "bf16 autocast on a CPU without AMX is slower than fp32 (6.1-6.6 against "
+                '3.9-4.2 s per batch of 16 on an AVX-512 Xeon, model card): set "bf16": false',
+                stacklevel=2,
+            )
     layout = cfg.layout()
     frames = load_frames(data, cfg.split, layout, cfg.max_frames, progress)
     data_info = {
