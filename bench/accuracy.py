@@ -31,7 +31,6 @@ from kitti.iou import box2d_overlap_matrix
 from kitti.stats import PairStats
 from monopair.images import decode_image
 from monopair.pipeline import Detector, PipelineOptions, to_kitti_objects
-from solver.refine import refine
 
 PAIR_GROUPS = ((0, 1), (2, 4), (5, 8), (9, 10**6))
 # Labels a detection of a class may overlap without being a false positive (the devkit's
@@ -150,7 +149,7 @@ def run_detector(ds: KittiDataset, frames: list[str], detector: Detector, thresh
         result = detector.detect(image, camera, options)
         times["network_and_decode"].append(sum(result.timings_ms.values()))
         tic = time.perf_counter()
-        refined, _ = refine(result.detections, result.pairs, camera, detector.refine_options)
+        refined, _ = detector.refine(result.detections, result.pairs, camera)
         times["pair_solve"].append((time.perf_counter() - tic) * 1000)
         times["refined_objects"].append(float(refined.refined.sum()))
         times["detections"].append(float(len(refined)))

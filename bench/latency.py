@@ -703,7 +703,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     results = []
     for i in range(len(frames)):
         dets, pairs = decoded[i]
-        refined, summary = refine(dets, pairs, frames[i].calib, detector.refine_options)
+        refined, summary = detector.refine(dets, pairs, frames[i].calib)
         results.append(DetectionResult(refined, pairs, summary, images[i].shape[1::-1]))
     classes = detector.classes
 

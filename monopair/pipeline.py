@@ -132,6 +132,22 @@ class Detector:
             return False
         return self.model.info.refine_default if options.refine is None else options.refine
 
+    def refine(
+        self, detections: Detections, pairs: PairConstraints, calib: Calibration
+    ) -> tuple[Detections, RefineSummary]:
+        """The pair refinement with the model's solve, the refined objects' posterior location
+        sigma times the model's measured scale."""
+        detections, summary = refine(detections, pairs, calib, self.refine_options)
+        scale = self.model.info.sigma_scale.location
+        if scale != (1.0, 1.0, 1.0):
+            sigma = np.where(
+                detections.refined[:, None],
+                detections.sigma_location * np.asarray(scale),
+                detections.sigma_location,
+            )
+            detections = replace(detections, sigma_location=sigma)
+        return detections, summary
+
     def postprocess(
         self,
         outputs: dict[str, NDArray],
@@ -143,21 +159,13 @@ class Detector:
         """Network outputs -> decoded (and, as ``refines`` says, refined) detections."""
         timings: dict[str, float] = {}
         tic = time.perf_counter()
-        scale = self.model.info.sigma_scale
         config = self.decode_config(options)
         detections, pairs = decode(outputs, self.layout, calib, affine, image_size, config)
         detections = with_location_sigma(detections, calib)
         tic = _lap(timings, "head_decode", tic)
         summary = None
         if self.refines(options):
-            detections, summary = refine(detections, pairs, calib, self.refine_options)
-            if scale.location != (1.0, 1.0, 1.0):
-                sigma = np.where(
-                    detections.refined[:, None],
-                    detections.sigma_location * np.asarray(scale.location),
-                    detections.sigma_location,
-                )
-                detections = replace(detections, sigma_location=sigma)
+            detections, summary = self.refine(detections, pairs, calib)
         _lap(timings, "pair_solve", tic)
         return DetectionResult(detections, pairs, summary, image_size, timings)
 

@@ -268,3 +268,24 @@ def test_recommended_threshold_keeps_the_cars_the_heatmap_found(monkeypatch):
     assert info.scoring == {"depth_confidence": 10.0}  # the chosen confidence stays in force
     floor = calibrate.recommended_threshold(frames, PipelineOptions(score_threshold=0.25), 10.0)
     assert floor["score_threshold"] == 0.25  # never under the threshold calibrate decoded at
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_refined_posterior_sigma_carries_the_models_location_scale():
+    """``Detector.refine`` (the service's and bench.accuracy's refinement step): the solve,
+    then the refined objects' posterior location sigma times the recorded per-axis scale."""
+    from monopair.pipeline import Detector, with_location_sigma
+    from solver.refine import refine
+
+    detector = Detector()
+    scale = np.asarray(detector.model.info.sigma_scale.location)
+    assert not np.allclose(scale, 1.0)  # the default model is calibrated
+    dets, pairs = _decode(SigmaScale())
+    dets = with_location_sigma(dets, Calibration(P_IN))
+    plain, _ = refine(dets, pairs, Calibration(P_IN), detector.refine_options)
+    scaled, summary = detector.refine(dets, pairs, Calibration(P_IN))
+    assert summary.usable and scaled.refined.any() and not scaled.refined.all()
+    r = scaled.refined
+    np.testing.assert_allclose(scaled.sigma_location[r], plain.sigma_location[r] * scale)
+    np.testing.assert_array_equal(scaled.sigma_location[~r], plain.sigma_location[~r])
+    np.testing.assert_array_equal(scaled.location, plain.location)
