@@ -117,13 +117,17 @@ def image_files(folder: str | Path) -> list[Path]:
 
 
 def load_real_frames(
-    folder: str | Path, layout: Layout, progress: bool = True, limit: int | None = None
+    folder: str | Path,
+    layout: Layout,
+    progress: bool = True,
+    limit: int | None = None,
+    desc: str = "load real frames",
 ) -> NDArray[np.uint8]:
     """Every image under ``folder`` (recursively; the first ``limit`` in name order),
     letterboxed to the input size: (N, H, W, 3) RGB."""
     paths = image_files(folder)[:limit]
     size = (layout.input_width, layout.input_height)
-    bar = tqdm(paths, desc="load real frames", unit="frame", disable=not progress)
+    bar = tqdm(paths, desc=desc, unit="frame", disable=not progress)
     return np.stack([read_letterboxed(path, size)[0] for path in bar])
 
 

@@ -222,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
         from .dataset import load_real_frames
 
         layout = OnnxModel(args.model).layout
-        images = load_real_frames(args.frames, layout, limit=args.limit)
+        images = load_real_frames(args.frames, layout, limit=args.limit, desc="load frames")
         frames = torch.from_numpy(images).permute(0, 3, 1, 2).contiguous()
     errors = recover(args.model, args.out, frames)
     worst = max(errors, key=errors.__getitem__)
