@@ -19,7 +19,6 @@ The recovered network is checked against the ONNX file with ONNX Runtime before 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
@@ -112,25 +111,22 @@ def _conv_output_moments(
 
 
 @torch.no_grad()
-def recover_network(
-    model: str | Path, frames: torch.Tensor | None = None
-) -> tuple[MonoPairNet, dict[str, str]]:
-    """The ``MonoPairNet`` inside an exported ONNX file and the file's metadata (prefix
-    stripped). ``frames`` (N, 3, H, W uint8) measure the BatchNorm statistics (module doc)."""
+def recover_network(model: OnnxModel, frames: torch.Tensor | None = None) -> MonoPairNet:
+    """The ``MonoPairNet`` inside a loaded (validated) export; ``frames`` (N, 3, H, W uint8)
+    measure the BatchNorm statistics (module doc)."""
     import onnx
 
-    info = OnnxModel(model).info  # validated: layout, hash, outputs
-    layout, meta = info.layout, dict(info.metadata)
+    layout, meta = model.layout, model.info.metadata
     if "network" not in meta:
-        raise RecoveryError(f"{model}: no {METADATA_PREFIX}network metadata")
-    proto = onnx.load(str(model))
+        raise RecoveryError(f"{model.info.path}: no {METADATA_PREFIX}network metadata")
+    proto = onnx.load(model.info.path)
     net = MonoPairNet(layout, NetworkConfig.from_dict(json.loads(meta["network"])), False).eval()
     example = torch.zeros(1, 3, layout.input_height, layout.input_width)
     order = _call_order(net, example)
     weights = _onnx_convs(proto)
     if len(order) != len(weights):
         raise RecoveryError(
-            f"{model}: {len(weights)} convs in the graph, {len(order)} in the network its "
+            f"{model.info.path}: {len(weights)} convs in the graph, {len(order)} in the network its "
             f"metadata names ({meta['network']})"
         )
     for k, ((conv, bn), (w, b)) in enumerate(zip(order, weights, strict=True)):
@@ -161,45 +157,51 @@ def recover_network(
             bn.running_var.copy_(var)
             bn.weight.copy_(torch.sqrt(var + bn.eps))
             bn.bias.add_(mean)
-    return net, meta
+    return net
 
 
-def check_against_onnx(
-    net: MonoPairNet, model: str | Path, flip_test: bool, atol: float = 1e-3
-) -> dict[str, float]:
+def check_against_onnx(net: MonoPairNet, model: OnnxModel, atol: float = 1e-3) -> dict[str, float]:
     """Max |torch - ORT| per dense output on a random image; raises beyond ``atol`` x scale."""
     layout = net.layout
     image = torch.randint(0, 255, (1, 3, layout.input_height, layout.input_width))
     image = image.to(torch.uint8)
     names = [b.name for b in layout.branches]
-    got = OnnxModel(model).run(image.numpy())
+    got = model.run(image.numpy())
     with torch.no_grad():
-        want = DeployModel(net.eval(), flip_test)(image)
+        want = DeployModel(net.eval(), model.info.flip_test)(image)
     errors = {}
     for name, w in zip(names, want, strict=False):
         errors[name] = float(np.max(np.abs(got[name].astype(np.float64) - w.double().numpy())))
         if errors[name] > atol * max(1.0, float(w.abs().max())):
             raise RecoveryError(
-                f"recovered network disagrees with {model} on {name}: {errors[name]:.2e}"
+                f"recovered network disagrees with {model.info.path} on {name}: {errors[name]:.2e}"
             )
     return errors
 
 
 def recover(
-    model: str | Path, out: str | Path, frames: torch.Tensor | None = None
-) -> dict[str, float]:
-    """Write a checkpoint (``models.train`` format, no optimizer state) with the weights of
-    ``model``; returns the max |torch - ORT| per output of the check."""
-    net, meta = recover_network(model, frames)
-    flip_test = json.loads(meta.get("flip_test", "false"))
-    errors = check_against_onnx(net, model, flip_test)
-    digest = hashlib.sha256(Path(model).read_bytes()).hexdigest()
+    path: str | Path, out: str | Path, frames: str | Path | None = None, limit: int = 64
+) -> tuple[dict[str, float], int]:
+    """Write a checkpoint (``models.train`` format, no optimizer state) with the weights of the
+    export at ``path``, BatchNorm statistics from the first ``limit`` images under ``frames``
+    (None: identity BatchNorms). Returns the max |torch - ORT| per output of the check and the
+    number of frames used."""
+    model = OnnxModel(path)  # validated: layout, hash, outputs
+    images = None
+    if frames is not None:
+        from .dataset import load_real_frames
+
+        letterboxed = load_real_frames(frames, model.layout, limit=limit, desc="load frames")
+        images = torch.from_numpy(letterboxed).permute(0, 3, 1, 2).contiguous()
+    net = recover_network(model, images)
+    errors = check_against_onnx(net, model)
+    meta = model.info.metadata
     data = json.loads(meta.get("training_data", "{}"))
-    data["training_focal"] = float(meta.get("training_focal", 0.0))
+    data["training_focal"] = model.info.training_focal
     data["recovered_from"] = {
-        "model": Path(model).name,
-        "sha256": digest,
-        "batchnorm_statistics_frames": 0 if frames is None else len(frames),
+        "model": Path(path).name,
+        "sha256": model.info.sha256,
+        "batchnorm_statistics_frames": 0 if images is None else len(images),
     }
     state = {
         "model": net.state_dict(),
@@ -213,23 +215,12 @@ def recover(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(state, out)
-    return errors
+    return errors, data["recovered_from"]["batchnorm_statistics_frames"]
 
 
 def run(args: argparse.Namespace) -> int:
-    frames = None
-    if args.frames:
-        from .dataset import load_real_frames
-
-        layout = OnnxModel(args.model).layout
-        images = load_real_frames(args.frames, layout, limit=args.limit, desc="load frames")
-        frames = torch.from_numpy(images).permute(0, 3, 1, 2).contiguous()
-    errors = recover(args.model, args.out, frames)
+    errors, used = recover(args.model, args.out, args.frames, args.limit)
     worst = max(errors, key=errors.__getitem__)
-    stats = (
-        f"BatchNorm statistics from {len(frames)} frames"
-        if frames is not None
-        else ("BatchNorms as the identity (exact in eval mode only)")
-    )
+    stats = f"BatchNorm statistics from {used} frames" if used else "identity BatchNorms"
     print(f"wrote {args.out}; {stats}; torch vs ORT max error {errors[worst]:.2e} ({worst})")
     return 0

@@ -279,14 +279,14 @@ def test_recovered_checkpoint_exports_back_to_the_same_model(smoke_run, tmp_path
     # (batch statistics) stays close to the eval output, so training resumes where it was.
     frames = torch.from_numpy(image).repeat(4, 1, 1, 1)
     frames[1:] = torch.from_numpy(np.random.default_rng(2).integers(0, 255, (3, 3, 96, 320)))
-    net, _ = recover_network(plain_path, frames)
+    net = recover_network(OnnxModel(plain_path), frames)
     from models.network import normalize
 
     with torch.no_grad():
         x = normalize(frames, net.layout)
         evaluated = net.eval().backbone(x)
         trained = net.train().backbone(x)
-        identity, _ = recover_network(plain_path)
+        identity = recover_network(OnnxModel(plain_path))
         untouched = identity.train().backbone(x)
     scale = float(evaluated.abs().max())
     assert float((trained - evaluated).abs().max()) < 1e-3 * scale
