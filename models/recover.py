@@ -84,13 +84,12 @@ def _call_order(net: nn.Module, example: torch.Tensor) -> list[tuple[nn.Conv2d, 
 def _conv_output_moments(
     net: MonoPairNet, convs: list[nn.Conv2d], frames: torch.Tensor, batch_size: int = 8
 ) -> dict[nn.Conv2d, tuple[torch.Tensor, torch.Tensor]]:
-    """Per-channel mean and variance of each conv's output (bias excluded) over ``frames``."""
+    """Per-channel mean and variance of each conv's output over ``frames`` (the convs before a
+    BatchNorm, whose own bias ``recover_network`` has zeroed)."""
     sums = {c: [0.0, 0.0, 0] for c in convs}
 
     def record(conv, inputs, output):
         x = output.double()
-        if conv.bias is not None:
-            x = x - conv.bias.double().view(1, -1, 1, 1)
         acc = sums[conv]
         acc[0] = acc[0] + x.sum(dim=(0, 2, 3))
         acc[1] = acc[1] + (x * x).sum(dim=(0, 2, 3))
