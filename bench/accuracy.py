@@ -89,6 +89,32 @@ def sweep_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def size_bias(gt: dict, pred: dict, frames: list[str]) -> dict:
+    """How much larger and farther the model sees cars than they are: medians of detected /
+    labelled 2D box height and depth over labelled cars with a Car detection at 2D IoU >=
+    0.5 (the best-overlapping one, any score in ``pred``)."""
+    height, depth = [], []
+    for f in frames:
+        cars = [g for g in gt[f] if g.type == "Car"]
+        dets = [d for d in pred[f] if d.type == "Car"]
+        if not cars or not dets:
+            continue
+        iou = box2d_overlap_matrix([c.bbox for c in cars], [d.bbox for d in dets])
+        for car, row in zip(cars, iou, strict=True):
+            det = dets[int(row.argmax())]
+            if row.max() >= 0.5:
+                height.append((det.bbox[3] - det.bbox[1]) / max(car.bbox[3] - car.bbox[1], 1e-6))
+                depth.append(det.location[2] / car.location[2])
+    median = lambda v: float(np.median(v)) if v else None  # noqa: E731
+    return {"cars": len(height), "box_height": median(height), "depth": median(depth)}
+
+
+def bias_text(bias: dict) -> str:
+    if not bias["cars"]:
+        return "no car found"
+    return f"box height x{bias['box_height']:.3f}, depth x{bias['depth']:.3f} ({bias['cars']} cars)"
+
+
 def real_report(root: Path, detector: Detector, threshold: float, default_threshold: float) -> dict:
     """The model on labelled real frames: Car AP40 (2D@0.7, BEV/3D@0.5) and FP per frame."""
     ds = KittiDataset(root)
@@ -106,6 +132,7 @@ def real_report(root: Path, detector: Detector, threshold: float, default_thresh
             "fp_per_frame": float(np.mean(fps)),
         }
     out["sweep_off"] = threshold_sweep(gt, off, frames)
+    out["size_bias_off"] = size_bias(gt, off, frames)
     return out
 
 
@@ -252,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     off, on, times = run_detector(ds, frames, detector, args.score_threshold)
     gt = {f: ds.label(f) for f in frames}
     report_off, report_on = evaluate_kitti(gt, off, frames), evaluate_kitti(gt, on, frames)
+    rendered_bias = size_bias(gt, off, frames)
     counts = {f: car_pair_count(gt[f]) for f in frames}
     groups = {}
     for lo, hi in PAIR_GROUPS:
@@ -281,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
             f"\n### Real frames by score threshold (refinement off; the default is {default:g})\n"
         )
         print(sweep_table(real["sweep_off"]))
+        print(f"\nDetected / labelled cars, refinement off: rendered {bias_text(rendered_bias)}; "
+              f"real {bias_text(real['size_bias_off'])}")  # fmt: skip
     if args.json:
         Path(args.json).write_text(
             json.dumps(
@@ -293,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
                     "by_pair_count": {
                         k: {"frames": n, "off": a, "on": b} for k, (a, b, n) in groups.items()
                     },
+                    "size_bias_off": rendered_bias,
                     "real": real,
                     "median_per_frame": {
                         k: float(np.median(v)) for k, v in times.items()

@@ -36,8 +36,9 @@ def _synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="rendering processes")
     p.add_argument("--limit", type=int, default=None, help="render only the first N layouts")
     p.add_argument(
-        "--style", choices=("flat", "textured"), default="flat",
-        help="render style (synth/style.py): flat = style 1, textured = style 2",
+        "--style", choices=("flat", "textured", "detailed"), default="flat",
+        help="render style (synth/style.py): flat = style 1, textured = style 2, "
+        "detailed = style 3 (style 2 with real-looking car shapes and contact shadows)",
     )  # fmt: skip
     p.add_argument("--split", default=None, help="with --layouts: only this ImageSets split")
     p.add_argument("--focal", type=float, default=721.5377, help="procedural focal length (px)")

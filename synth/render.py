@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .shapes import GLASS, Part, box, frustum, object_parts
-from .style import STYLES, cast_shadows, surface_detail, vignette
+from .style import STYLES, cast_shadows, contact_shadows, surface_detail, vignette
 
 FloatArray = NDArray[np.float64]
 
@@ -51,6 +51,7 @@ class Mesh:
     is_decal: NDArray[np.bool_]
     part: NDArray[np.int64]  # part index of each polygon
     part_centers: FloatArray  # (P, 3)
+    part_underneath: NDArray[np.bool_]  # (P,) parts drawn before the others
 
 
 def compile_mesh(parts: list[Part]) -> Mesh:
@@ -93,6 +94,7 @@ def compile_mesh(parts: list[Part]) -> Mesh:
         is_decal=np.array(is_decal),
         part=np.array(part_idx, dtype=np.int64),
         part_centers=np.array(centers),
+        part_underneath=np.array([part.underneath for part in parts]),
     )
 
 
@@ -155,8 +157,11 @@ def place(mesh: Mesh, rotation_y: float, location, P: FloatArray, centre: FloatA
         colours = colours * (1.0 - f) + haze * f
     part_centres = mesh.part_centers @ R.T + t
     part_dist = np.linalg.norm(part_centres - centre, axis=1)
-    # far parts first; inside a part faces before decals (polygons are stored that way)
-    order = np.lexsort((np.arange(len(counts)), -part_dist[mesh.part]))
+    # parts underneath first, then far parts first; inside a part faces before decals
+    # (polygons are stored that way)
+    order = np.lexsort(
+        (np.arange(len(counts)), -part_dist[mesh.part], ~mesh.part_underneath[mesh.part])
+    )
     obj_dist = float(np.linalg.norm(verts.mean(axis=0) - centre))
     return PlacedMesh(verts, mesh.starts, visible, colours, order, mesh.is_decal, obj_dist)
 
@@ -589,13 +594,15 @@ def render_frame(
     draw_background(image, P, background_parts(ground, rng, keep_clear), haze)
     for b in dontcare:
         draw_dontcare(image, b, rng)
-    textured = style == "textured"
+    textured = style in ("textured", "detailed")
     if textured:
         cast_shadows(image, P, [footprint(o) for o in objects], rng)
+    if style == "detailed":
+        contact_shadows(image, P, [footprint(o) for o in objects], rng)
     centre = camera_centre(P)
     placed = [
         place(
-            compile_mesh(object_parts(o.kind, o.dims, rng)),
+            compile_mesh(object_parts(o.kind, o.dims, rng, style)),
             o.rotation_y,
             o.location,
             P,
@@ -607,7 +614,8 @@ def render_frame(
     for k in sorted(range(len(objects)), key=lambda i: -placed[i].distance):
         draw_mesh(image, ids, placed[k], P, objects[k].object_id)
     if textured:
-        image = vignette(surface_detail(image, ids, rng), rng)
+        strength = (0.01, 0.08) if style == "detailed" else (0.04, 0.25)
+        image = vignette(surface_detail(image, ids, rng, strength), rng)
     if effects:
         image = camera_effects(image, rng, strong=textured)
     return image, ids, placed

@@ -27,6 +27,8 @@ HEADLIGHT_YELLOW = (120.0, 215.0, 250.0)
 TAIL_RED = (30.0, 25.0, 205.0)
 GRILLE = (35.0, 35.0, 38.0)
 PLATE = (225.0, 225.0, 225.0)
+UNDERBODY = (18.0, 18.0, 20.0)
+BUMPER_BLACK = (38.0, 38.0, 40.0)
 
 CAR_PAINTS = np.array(
     [
@@ -35,6 +37,13 @@ CAR_PAINTS = np.array(
         [200, 210, 215], [60, 60, 60], [30, 80, 150], [120, 90, 60],
     ],
     dtype=np.float64,
+)  # fmt: skip
+# Style 3 paints with the frequencies of the road (white, black, silvers and greys most):
+# BGR, weight.
+REAL_CAR_PAINTS = (
+    ((235, 236, 238), 0.2), ((22, 22, 24), 0.17), ((165, 165, 168), 0.16),
+    ((110, 110, 114), 0.13), ((70, 70, 74), 0.08), ((90, 45, 25), 0.08), ((35, 35, 150), 0.07),
+    ((200, 205, 210), 0.05), ((40, 70, 40), 0.02), ((120, 140, 160), 0.02), ((40, 160, 210), 0.02),
 )  # fmt: skip
 SKIN = np.array([[150, 180, 225], [110, 145, 200], [70, 100, 150], [170, 200, 235]], float)
 CLOTH = np.array(
@@ -63,6 +72,7 @@ class Part:
     normals: FloatArray  # (F, 3)
     colour: tuple[float, float, float]
     decals: list[Decal] = field(default_factory=list)
+    underneath: bool = False  # drawn before the object's other parts (wheels, underbody)
 
     @property
     def center(self) -> FloatArray:
@@ -233,6 +243,85 @@ def car(h: float, w: float, l: float, rng: np.random.Generator) -> list[Part]:
         cabin.face_decal(side, 0.06, 0.47, 0.12, 0.86, GLASS)
         cabin.face_decal(side, 0.53, 0.94, 0.12, 0.86, GLASS)
     return [body, cabin, *_wheels(l, w, radius, (lx - 1.4 * radius, -lx + 1.4 * radius), 0.2)]
+
+
+def _real_paint(rng: np.random.Generator) -> NDArray[np.float64]:
+    colours = np.array([c for c, _ in REAL_CAR_PAINTS], np.float64)
+    weights = np.array([p for _, p in REAL_CAR_PAINTS])
+    base = colours[rng.choice(len(colours), p=weights / weights.sum())]
+    return np.clip(base * rng.uniform(0.9, 1.1) + rng.normal(0, 5, 3), 0, 255)
+
+
+def _side_decal(part: Part, face: int, xc: float, yc: float, radius: float, y_low: float,
+                y_high: float, colour, sides: int = 16) -> None:  # fmt: skip
+    """A disc (xc, yc, radius) cut to y_high <= y <= y_low, on a side face of a frustum: the
+    face is planar with z a linear function of y, so each vertex takes the face's z there."""
+    a = np.linspace(0.0, 2.0 * np.pi, sides, endpoint=False)
+    ring = np.stack([xc + radius * np.cos(a), np.clip(yc + radius * np.sin(a), y_high, y_low)], 1)
+    q = part.faces[face]  # bottom edge q0 q1, top edge q2 q3
+    y_b, y_t, z_b, z_t = q[0, 1], q[3, 1], q[0, 2], q[3, 2]
+    z = z_b + (z_t - z_b) * (ring[:, 1] - y_b) / (y_t - y_b)
+    part.decals.append(Decal(face, np.column_stack([ring, z]), tuple(colour)))
+
+
+def sedan(h: float, w: float, l: float, rng: np.random.Generator) -> list[Part]:
+    """Style 3's car: a lower body tucked in at the bumpers and the sills, sloping bonnet and
+    boot, a wide glasshouse with slanted glass, wheels inside the body and under it (only
+    their lower part and the wheel arches show), a dark underbody, plates on the bumpers."""
+    paint = _real_paint(rng)
+    radius = min(0.21 * h, 0.16 * l, 0.34) * rng.uniform(0.9, 1.0)
+    clear = rng.uniform(0.16, 0.24)  # bumper and sill height
+    belt = h * rng.uniform(0.5, 0.58)
+    lx = l / 2
+    tuck_front, tuck_rear = rng.uniform(0.05, 0.15, 2)
+    body = frustum(
+        (-lx + tuck_rear, lx - tuck_front, -w / 2 + 0.06, w / 2 - 0.06),
+        (-lx + rng.uniform(0.05, 0.2), lx - rng.uniform(0.15, 0.35), -w / 2 + 0.05, w / 2 - 0.05),
+        -clear,
+        -belt,
+        paint,
+    )
+    if rng.random() < 0.35:  # unpainted bumpers
+        for face in (FRONT, REAR):
+            body.face_decal(face, 0.0, 1.0, 0.0, 0.3, BUMPER_BLACK)
+    lamp = HEADLIGHT_WHITE if rng.random() < 0.6 else HEADLIGHT_YELLOW
+    width = rng.uniform(0.12, 0.22)
+    for s0, s1 in ((0.03, 0.03 + width), (0.97 - width, 0.97)):
+        body.face_decal(FRONT, s0, s1, 0.62, 0.88, lamp, emissive=True)
+        body.face_decal(REAR, s0, s1, 0.6, 0.9, TAIL_RED, emissive=True)
+    body.face_decal(FRONT, 0.32, 0.68, 0.5, 0.8, GRILLE)
+    body.face_decal(FRONT, 0.4, 0.6, 0.15, 0.4, PLATE)
+    body.face_decal(REAR, 0.38, 0.62, 0.3, 0.55, PLATE)
+    front_end = lx * rng.uniform(0.15, 0.4)
+    rear_end = -lx * rng.uniform(0.55, 0.9)
+    side = w / 2 - rng.uniform(0.08, 0.12)
+    roof_side = w / 2 - rng.uniform(0.2, 0.3)
+    rear_top = rear_end + rng.uniform(0.15, 0.5)
+    front_top = max(front_end - rng.uniform(0.6, 0.9), rear_top + 0.4)
+    cabin = frustum((rear_end, front_end, -side, side), (rear_top, front_top, -roof_side,
+                    roof_side), -belt, -h, paint)  # fmt: skip
+    glass = np.full(3, rng.uniform(25, 75)) + np.array([rng.uniform(0, 25), 5.0, 0.0])
+    cabin.face_decal(FRONT, 0.04, 0.96, 0.06, 0.94, glass)
+    cabin.face_decal(REAR, 0.05, 0.95, 0.1, 0.9, glass)
+    for face in (LEFT, RIGHT):
+        cabin.face_decal(face, 0.04, 0.48, 0.1, 0.88, glass)
+        cabin.face_decal(face, 0.52, 0.96, 0.1, 0.88, glass)
+    xs = (lx - l * rng.uniform(0.18, 0.23), -lx + l * rng.uniform(0.2, 0.25))
+    rim = np.array(RIM) * rng.uniform(0.5, 1.0)
+    for x in xs:
+        for face in (LEFT, RIGHT):
+            _side_decal(body, face, x, -radius, 1.12 * radius, -clear, -belt + 0.05, UNDERBODY)
+            _side_decal(body, face, x, -radius, 0.6 * radius, -clear, -belt + 0.05, rim)
+    wheels = _wheels(l, w, radius, xs, 0.2)
+    for wheel in wheels:  # pulled inside the body: the sill hides their tops
+        for face in wheel.faces:
+            face[:, 2] -= np.sign(face[:, 2].mean()) * 0.03
+        for decal in wheel.decals:
+            decal.verts[:, 2] -= np.sign(decal.verts[:, 2].mean()) * 0.03
+    underbody = box(-lx + 0.3, lx - 0.3, -0.1, -clear - 0.02, -w / 2 + 0.2, w / 2 - 0.2, UNDERBODY)
+    for part in (*wheels, underbody):
+        part.underneath = True
+    return [underbody, *wheels, body, cabin]
 
 
 def van(h: float, w: float, l: float, rng: np.random.Generator) -> list[Part]:
@@ -461,8 +550,12 @@ SHAPES = {
 }
 
 
-def object_parts(kind: str, dims_hwl, rng: np.random.Generator) -> list[Part]:
-    """The parts of a labelled object of class ``kind`` with dims (h, w, l)."""
+# Shapes a style draws differently from style 1 and 2 (synth.style.STYLES).
+STYLE_SHAPES: dict[str, dict] = {"detailed": {"Car": sedan}}
+
+
+def object_parts(kind: str, dims_hwl, rng: np.random.Generator, style: str = "flat") -> list[Part]:
+    """The parts of a labelled object of class ``kind`` with dims (h, w, l) in ``style``."""
     h, w, l = (max(float(v), 0.05) for v in dims_hwl)
-    builder = SHAPES.get(kind, misc)
+    builder = STYLE_SHAPES.get(style, {}).get(kind) or SHAPES.get(kind, misc)
     return builder(h, w, l, rng)

@@ -6,6 +6,12 @@ photographs do, while geometry and labels stay exactly those of the layout.
   (the photographs scikit-image ships), sky reflections and specular highlights on bodies,
   soft cast shadows under objects, dappled shadows over the street, a per-frame light colour
   and intensity, vignetting, and stronger sensor effects (noise, blur, JPEG).
+- ``detailed`` (style 3): style 2 with cars shaped like real ones (``synth.shapes.sedan``:
+  tucked bumpers and sills, sloping bonnet and boot, wide slanted glass, wheels under the body
+  with arches, a dark underbody, the paint colours of real traffic) and a dark contact shadow
+  under every object; paint and glass nearly smooth (photo texture at a third of
+  style 2's strength). Real cars looked about 14% smaller to the style-2 model than they are
+  (box size, depth) and its renderings' cars show big wheels at the corners below a box.
 
 Every random choice comes from the frame's ``rng``, so a frame is a function of (seed, frame).
 """
@@ -20,8 +26,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-STYLES = ("flat", "textured")
-STYLE_VERSION = {"flat": 1, "textured": 2}
+STYLES = ("flat", "textured", "detailed")
+STYLE_VERSION = {"flat": 1, "textured": 2, "detailed": 3}
 
 # Photographs shipped inside the scikit-image wheel (no download): surface detail sources.
 TEXTURE_FILES = (
@@ -88,20 +94,10 @@ def _low_frequency(rng: np.random.Generator, width: int, height: int, cells: int
     return np.clip(cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC), 0.0, 1.0)
 
 
-def cast_shadows(
-    image: NDArray[np.uint8],
-    P: FloatArray,
-    footprints: list[FloatArray],
-    rng: np.random.Generator,
-) -> None:
-    """Darken the ground under each object (its bottom rectangle, widened and shifted away
-    from the light), with soft edges; drawn before the objects so they cover it."""
-    if not footprints:
-        return
-    height, width = image.shape[:2]
-    mask = np.zeros((height, width), dtype=np.float32)
-    shift = np.array([rng.uniform(-0.6, 0.6), 0.0, rng.uniform(-0.4, 0.6)])
-    grow = rng.uniform(1.05, 1.3)
+def _footprint_mask(P: FloatArray, footprints: list[FloatArray], shape: tuple[int, int],
+                    shift: FloatArray, grow: float) -> NDArray[np.float32]:  # fmt: skip
+    """1 inside each footprint (grown about its centre by ``grow``, moved by ``shift``)."""
+    mask = np.zeros(shape, dtype=np.float32)
     for corners in footprints:
         centre = corners.mean(axis=0)
         pts = (corners - centre) * grow + centre + shift
@@ -112,16 +108,50 @@ def cast_shadows(
         if not np.all(np.isfinite(uv)) or np.abs(uv).max() > 1e5:
             continue
         cv2.fillConvexPoly(mask, np.round(uv).astype(np.int32), 1.0, cv2.LINE_AA)
-    sigma = rng.uniform(1.5, 4.0)
+    return mask
+
+
+def _darken(image: NDArray[np.uint8], mask: NDArray[np.float32], sigma: float, strength: float) -> None:  # fmt: skip
     soft = cv2.GaussianBlur(mask, (0, 0), sigma)
-    strength = rng.uniform(0.35, 0.7)
     factor = 1.0 - strength * np.clip(soft, 0.0, 1.0)
     image[:] = np.clip(image * factor[..., None], 0, 255).astype(np.uint8)
 
 
-def surface_detail(image: NDArray[np.uint8], ids: NDArray[np.uint16], rng: np.random.Generator) -> NDArray[np.uint8]:  # fmt: skip
-    """Texture, reflections and highlights on each labelled object; texture on the background;
-    dappled light over everything below the horizon; the frame's light colour."""
+def cast_shadows(
+    image: NDArray[np.uint8],
+    P: FloatArray,
+    footprints: list[FloatArray],
+    rng: np.random.Generator,
+) -> None:
+    """Darken the ground under each object (its bottom rectangle, widened and shifted away
+    from the light), with soft edges; drawn before the objects so they cover it."""
+    if not footprints:
+        return
+    shift = np.array([rng.uniform(-0.6, 0.6), 0.0, rng.uniform(-0.4, 0.6)])
+    grow = rng.uniform(1.05, 1.3)
+    mask = _footprint_mask(P, footprints, image.shape[:2], shift, grow)
+    _darken(image, mask, rng.uniform(1.5, 4.0), rng.uniform(0.35, 0.7))
+
+
+def contact_shadows(
+    image: NDArray[np.uint8],
+    P: FloatArray,
+    footprints: list[FloatArray],
+    rng: np.random.Generator,
+) -> None:
+    """The dark ground right under each object, where no light reaches (ambient occlusion):
+    its footprint, barely blurred, darkened strongly; drawn before the objects."""
+    if not footprints:
+        return
+    mask = _footprint_mask(P, footprints, image.shape[:2], np.zeros(3), rng.uniform(0.9, 1.0))
+    _darken(image, mask, rng.uniform(0.7, 1.5), rng.uniform(0.55, 0.85))
+
+
+def surface_detail(image: NDArray[np.uint8], ids: NDArray[np.uint16], rng: np.random.Generator,
+                   object_texture: tuple[float, float] = (0.04, 0.25)) -> NDArray[np.uint8]:  # fmt: skip
+    """Texture (strength drawn from ``object_texture``), reflections and highlights on each
+    labelled object; texture on the background; dappled light over everything below the
+    horizon; the frame's light colour."""
     height, width = image.shape[:2]
     out = image.astype(np.float32)
     background = ids == 0
@@ -136,7 +166,7 @@ def surface_detail(image: NDArray[np.uint8], ids: NDArray[np.uint16], rng: np.ra
         h, w = int(y1 - y0), int(x1 - x0)
         region = ids[y0:y1, x0:x1] == object_id
         patch = _texture_patch(rng, w, h, rng.uniform(0.3, 1.5))
-        gain = 1.0 + rng.uniform(0.04, 0.25) * patch
+        gain = 1.0 + rng.uniform(*object_texture) * patch
         rows = np.linspace(-1.0, 1.0, h, dtype=np.float32)[:, None]
         gain = gain + rng.uniform(0.0, 0.35) * -rows * np.ones((1, w), np.float32)
         n_spots = int(rng.integers(0, 4))

@@ -1,11 +1,12 @@
-"""bench.accuracy's real-frame report: recall and false positives by score threshold."""
+"""bench.accuracy's real-frame report: recall and false positives by score threshold, and the
+size bias of found cars."""
 
-from bench.accuracy import car_recall, threshold_sweep
+from bench.accuracy import car_recall, size_bias, threshold_sweep
 from kitti.io import KittiObject
 
 
-def _row(kind, box, score=None):
-    return KittiObject(kind, 0.0, 0, 0.0, box, (1.5, 1.6, 3.9), (0.0, 1.6, 20.0), 0.0, score)
+def _row(kind, box, score=None, z=20.0):
+    return KittiObject(kind, 0.0, 0, 0.0, box, (1.5, 1.6, 3.9), (0.0, 1.6, z), 0.0, score)
 
 
 def test_sweep_counts_found_cars_and_false_positives_per_threshold():
@@ -22,3 +23,19 @@ def test_sweep_counts_found_cars_and_false_positives_per_threshold():
     rows = {r["threshold"]: r for r in threshold_sweep(gt, pred, ["a"])}
     assert rows[0.15]["car_recall"] == 1.0 and rows[0.2]["car_recall"] == 0.5
     assert rows[0.3]["fp_per_frame"] == 1.0 and rows[0.4]["fp_per_frame"] == 0.0
+
+
+def test_size_bias_is_the_median_ratio_over_found_cars_only():
+    gt = {"a": [_row("Car", (100, 100, 200, 200)), _row("Car", (400, 100, 500, 200)),
+                _row("Car", (700, 100, 800, 200))], "b": []}  # fmt: skip
+    pred = {"a": [
+        _row("Car", (105, 105, 195, 195), 0.5, z=22.0),  # 0.9 x the height, 1.1 x the depth
+        _row("Car", (405, 110, 495, 190), 0.2, z=24.0),  # 0.8 x, 1.2 x
+        _row("Pedestrian", (700, 100, 800, 200), 0.9, z=10.0),  # another class: not a car
+        _row("Car", (1000, 100, 1100, 200), 0.9, z=10.0),  # overlaps no car
+    ], "b": [_row("Car", (0, 0, 50, 50), 0.9)]}  # fmt: skip
+    bias = size_bias(gt, pred, ["a", "b"])
+    assert bias["cars"] == 2
+    assert abs(bias["box_height"] - 0.85) < 1e-9 and abs(bias["depth"] - 1.15) < 1e-9
+    assert size_bias(gt, {"a": [], "b": []}, ["a", "b"]) == {"cars": 0, "box_height": None,
+                                                              "depth": None}  # fmt: skip

@@ -11,9 +11,9 @@ from kitti.dataset import KittiDataset
 from kitti.io import read_calib, read_label
 from kitti.stats import PairStats
 from models.geometry import box_corners, projected_box_2d, rotation_y_to_alpha
-from monopair.cli import main
+from monopair.cli import build_parser, main
 from synth.make import render_layout, synth_layouts
-from synth.render import Ground, SceneObject
+from synth.render import Ground, SceneObject, compile_mesh, place
 from synth.scene import (
     ProceduralConfig,
     occlusion_level,
@@ -22,6 +22,8 @@ from synth.scene import (
     render_and_label,
     render_procedural,
 )
+from synth.shapes import object_parts
+from synth.style import STYLES
 
 CONFIG = ProceduralConfig()
 
@@ -181,6 +183,51 @@ def test_textured_style_is_frozen_and_differs_from_flat(kitti_root):
         # texture and light: more local detail than the flat shading
         detail = lambda im: float(np.abs(np.diff(im.astype(np.int16), axis=1)).mean())  # noqa: E731
         assert detail(image) > detail(flat)
+
+
+# Style 3 (detailed): style 2 with real-looking car shapes and contact shadows.
+FROZEN_DETAILED = {
+    "000000": "e123ff50f2cb78e98a61861f5f291fc16cdbaea93b8c4938c570588f4936e88c",
+    "000125": "03bdd69c9bf243b5bd2437c78d49d3fa13fb1a4ee0058c7712db06e3cb671191",
+    "000250": "a741e9f9beaa443c4a9e79ced619546297d0f0713c897e23b1fc27f2c97dc2b7",
+}
+
+
+def test_detailed_style_is_frozen_and_differs_from_textured(kitti_root):
+    pytest.importorskip("skimage", reason="the detailed style needs scikit-image")
+    ds = KittiDataset(kitti_root)
+    for frame, digest in FROZEN_DETAILED.items():
+        args = (ds.label_path(frame), ds.calib_path(frame), frame)
+        image = render_layout(*args, seed=0, style="detailed")
+        assert hashlib.sha256(image.tobytes()).hexdigest() == digest, frame
+        assert not np.array_equal(image, render_layout(*args, seed=0, style="textured"))
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_detailed_cars_stay_in_their_box_with_wheels_drawn_first(seed):
+    rng = np.random.default_rng(seed)
+    h, w, l = rng.normal((1.53, 1.63, 3.88), (0.14, 0.10, 0.43))
+    parts = object_parts("Car", (h, w, l), rng, style="detailed")
+    verts = np.concatenate([f for p in parts for f in p.faces] +
+                           [d.verts for p in parts for d in p.decals])  # fmt: skip
+    assert np.all(np.abs(verts[:, 0]) <= l / 2 + 1e-9)
+    assert np.all((verts[:, 1] <= 1e-9) & (verts[:, 1] >= -h - 1e-9))
+    assert np.all(np.abs(verts[:, 2]) <= w / 2 + 1e-9)
+    # wheels and underbody are drawn before the body, so the body hides their tops
+    underneath = [p.underneath for p in parts]
+    assert sum(underneath) == 5 and not underneath[-1]
+    placed = place(compile_mesh(parts), 0.3, (0.0, 1.65, 10.0), np.eye(3, 4), np.zeros(3))
+    mesh = compile_mesh(parts)
+    first_body = int(np.argmax(~mesh.part_underneath[mesh.part]))
+    order = list(placed.order)
+    assert all(order.index(k) < order.index(first_body) for k in range(first_body))
+
+
+def test_cli_offers_every_render_style():
+    subparsers = next(a for a in build_parser()._actions if a.dest == "command")
+    synth = subparsers.choices["synth"]
+    style = next(a for a in synth._actions if "--style" in a.option_strings)
+    assert tuple(style.choices) == STYLES
 
 
 def test_unknown_style_is_refused(kitti_root):
