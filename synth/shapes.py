@@ -314,8 +314,8 @@ def sedan(h: float, w: float, l: float, rng: np.random.Generator) -> list[Part]:
             _side_decal(body, face, x, -radius, 0.6 * radius, -clear, -belt + 0.05, rim)
     wheels = _wheels(l, w, radius, xs, 0.2)
     for wheel in wheels:  # pulled inside the body: the sill hides their tops
-        for face in wheel.faces:
-            face[:, 2] -= np.sign(face[:, 2].mean()) * 0.03
+        for polygon in wheel.faces:
+            polygon[:, 2] -= np.sign(polygon[:, 2].mean()) * 0.03
         for decal in wheel.decals:
             decal.verts[:, 2] -= np.sign(decal.verts[:, 2].mean()) * 0.03
     underbody = box(-lx + 0.3, lx - 0.3, -0.1, -clear - 0.02, -w / 2 + 0.2, w / 2 - 0.2, UNDERBODY)

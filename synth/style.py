@@ -10,8 +10,8 @@ photographs do, while geometry and labels stay exactly those of the layout.
   tucked bumpers and sills, sloping bonnet and boot, wide slanted glass, wheels under the body
   with arches, a dark underbody, the paint colours of real traffic) and a dark contact shadow
   under every object; paint and glass nearly smooth (photo texture at a third of
-  style 2's strength). Real cars looked about 14% smaller to the style-2 model than they are
-  (box size, depth) and its renderings' cars show big wheels at the corners below a box.
+  style 2's strength). The style-2 model saw real cars 12% short and 8% too far
+  (``bench.accuracy --real``), and style 2's cars are boxes on big wheels at the corners.
 
 Every random choice comes from the frame's ``rng``, so a frame is a function of (seed, frame).
 """
