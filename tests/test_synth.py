@@ -172,13 +172,19 @@ FROZEN_TEXTURED = {
 }
 
 
-def test_textured_style_is_frozen_and_differs_from_flat(kitti_root):
-    pytest.importorskip("skimage", reason="the textured style needs scikit-image")
+def _frozen_renders(kitti_root, style, frozen):
+    """Each pinned frame rendered in ``style`` (its hash checked): (render args, image)."""
+    pytest.importorskip("skimage", reason=f"the {style} style needs scikit-image")
     ds = KittiDataset(kitti_root)
-    for frame, digest in FROZEN_TEXTURED.items():
+    for frame, digest in frozen.items():
         args = (ds.label_path(frame), ds.calib_path(frame), frame)
-        image = render_layout(*args, seed=0, style="textured")
+        image = render_layout(*args, seed=0, style=style)
         assert hashlib.sha256(image.tobytes()).hexdigest() == digest, frame
+        yield args, image
+
+
+def test_textured_style_is_frozen_and_differs_from_flat(kitti_root):
+    for args, image in _frozen_renders(kitti_root, "textured", FROZEN_TEXTURED):
         flat = render_layout(*args, seed=0)
         # texture and light: more local detail than the flat shading
         detail = lambda im: float(np.abs(np.diff(im.astype(np.int16), axis=1)).mean())  # noqa: E731
@@ -194,12 +200,7 @@ FROZEN_DETAILED = {
 
 
 def test_detailed_style_is_frozen_and_differs_from_textured(kitti_root):
-    pytest.importorskip("skimage", reason="the detailed style needs scikit-image")
-    ds = KittiDataset(kitti_root)
-    for frame, digest in FROZEN_DETAILED.items():
-        args = (ds.label_path(frame), ds.calib_path(frame), frame)
-        image = render_layout(*args, seed=0, style="detailed")
-        assert hashlib.sha256(image.tobytes()).hexdigest() == digest, frame
+    for args, image in _frozen_renders(kitti_root, "detailed", FROZEN_DETAILED):
         assert not np.array_equal(image, render_layout(*args, seed=0, style="textured"))
 
 
