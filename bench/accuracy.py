@@ -309,8 +309,10 @@ def main(argv: list[str] | None = None) -> int:
             f"\n### Real frames by score threshold (refinement off; the default is {default:g})\n"
         )
         print(sweep_table(real["sweep_off"]))
-        print(f"\nDetected / labelled cars, refinement off: rendered {bias_text(rendered_bias)}; "
-              f"real {bias_text(real['size_bias_off'])}")  # fmt: skip
+    real_bias = f"; real {bias_text(real['size_bias_off'])}" if real else ""
+    print(
+        f"\nDetected / labelled cars, refinement off: rendered {bias_text(rendered_bias)}{real_bias}"
+    )
     if args.json:
         Path(args.json).write_text(
             json.dumps(

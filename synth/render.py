@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .shapes import GLASS, Part, box, frustum, object_parts
-from .style import STYLES, cast_shadows, contact_shadows, surface_detail, vignette
+from .style import OBJECT_TEXTURE, STYLES, cast_shadows, contact_shadows, surface_detail, vignette
 
 FloatArray = NDArray[np.float64]
 
@@ -594,7 +594,7 @@ def render_frame(
     draw_background(image, P, background_parts(ground, rng, keep_clear), haze)
     for b in dontcare:
         draw_dontcare(image, b, rng)
-    textured = style in ("textured", "detailed")
+    textured = style in OBJECT_TEXTURE
     if textured:
         cast_shadows(image, P, [footprint(o) for o in objects], rng)
     if style == "detailed":
@@ -614,8 +614,7 @@ def render_frame(
     for k in sorted(range(len(objects)), key=lambda i: -placed[i].distance):
         draw_mesh(image, ids, placed[k], P, objects[k].object_id)
     if textured:
-        strength = (0.01, 0.08) if style == "detailed" else (0.04, 0.25)
-        image = vignette(surface_detail(image, ids, rng, strength), rng)
+        image = vignette(surface_detail(image, ids, rng, OBJECT_TEXTURE[style]), rng)
     if effects:
         image = camera_effects(image, rng, strong=textured)
     return image, ids, placed

@@ -28,6 +28,9 @@ FloatArray = NDArray[np.float64]
 
 STYLES = ("flat", "textured", "detailed")
 STYLE_VERSION = {"flat": 1, "textured": 2, "detailed": 3}
+# Strength range of the photo texture on labelled objects, by style (flat draws none).
+# Style 3's cars carry their own parts and paint, so texture only roughens them.
+OBJECT_TEXTURE = {"textured": (0.04, 0.25), "detailed": (0.01, 0.08)}
 
 # Photographs shipped inside the scikit-image wheel (no download): surface detail sources.
 TEXTURE_FILES = (
@@ -148,7 +151,7 @@ def contact_shadows(
 
 
 def surface_detail(image: NDArray[np.uint8], ids: NDArray[np.uint16], rng: np.random.Generator,
-                   object_texture: tuple[float, float] = (0.04, 0.25)) -> NDArray[np.uint8]:  # fmt: skip
+                   object_texture: tuple[float, float]) -> NDArray[np.uint8]:  # fmt: skip
     """Texture (strength drawn from ``object_texture``), reflections and highlights on each
     labelled object; texture on the background; dappled light over everything below the
     horizon; the frame's light colour."""
