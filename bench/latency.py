@@ -50,6 +50,7 @@ import numpy as np
 import onnx
 from numpy.typing import NDArray
 
+from bench.environment import library_versions
 from kitti.dataset import KittiDataset
 from models.decode import PEAK_INDICES, PEAK_SCORES, decode
 from models.layout import Layout
@@ -511,8 +512,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         "machine": {
             "cpus": len(os.sched_getaffinity(0)),
             "processor": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-            "onnxruntime": __import__("onnxruntime").__version__,
+            **library_versions(),
             "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
         },
         "frames": {"count": len(frames), "split": args.split, "jpeg_quality": JPEG_QUALITY},

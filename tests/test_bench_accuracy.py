@@ -1,7 +1,12 @@
-"""bench.accuracy's real-frame report: recall and false positives by score threshold, and the
-size bias of found cars."""
+"""bench.accuracy's real-frame report: recall and false positives by score threshold, the
+size bias of found cars, and the library versions every report records."""
+
+import cv2
+import numpy as np
+import onnxruntime
 
 from bench.accuracy import car_recall, size_bias, threshold_sweep
+from bench.environment import library_versions
 from kitti.io import KittiObject
 
 
@@ -39,3 +44,11 @@ def test_size_bias_is_the_median_ratio_over_found_cars_only():
     assert abs(bias["box_height"] - 0.85) < 1e-9 and abs(bias["depth"] - 1.15) < 1e-9
     assert size_bias(gt, {"a": [], "b": []}, ["a", "b"]) == {"cars": 0, "box_height": None,
                                                               "depth": None}  # fmt: skip
+
+
+def test_reports_name_the_library_versions_they_were_measured_with():
+    versions = library_versions()
+    assert versions["numpy"] == np.__version__
+    assert versions["onnxruntime"] == onnxruntime.__version__
+    # the wheel's version has a fourth, build number, field: 5.1.0.95 is OpenCV 5.1.0
+    assert versions["opencv-python-headless"].split(".")[:3] == cv2.__version__.split(".")[:3]

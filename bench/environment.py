@@ -1,0 +1,28 @@
+"""The libraries a measured number depends on, recorded beside it.
+
+The same model file scores differently under other library versions. OpenCV 5.1's bilinear
+``warpAffine`` (the letterbox) differs from 4.14's by up to 5 grey levels on 11% of a real
+frame's input pixels (PNG decoding is identical), and that moved the default model's
+real-frame Car 2D@0.7 from 7.00 to 5.00 (one car in 11 frames); ONNX Runtime 1.24 and 1.32
+gave identical numbers. A report is comparable only with one measured under the same versions.
+"""
+
+from __future__ import annotations
+
+import platform
+from importlib.metadata import PackageNotFoundError, version
+
+# distributions whose behaviour reaches the numbers: decoding and letterboxing (OpenCV),
+# inference (ONNX Runtime), decoding and evaluation (numpy)
+MEASURED_WITH = ("numpy", "onnxruntime", "opencv-python-headless")
+
+
+def library_versions() -> dict[str, str]:
+    """Python and each ``MEASURED_WITH`` distribution's installed version ("absent" if none)."""
+    out = {"python": platform.python_version()}
+    for name in MEASURED_WITH:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "absent"
+    return out
