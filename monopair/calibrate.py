@@ -469,7 +469,7 @@ def main(args: argparse.Namespace) -> int:
     scoring |= threshold
     run = run_solve(train, val, options, solve, base, report_off)
     scale, ratios = run.scale, run.ratios
-    verdict = run.verdict | {
+    verdict: dict[str, Any] = run.verdict | {
         "weighting": solve.weighting.value,
         "pair_sigma_factor": list(solve.pair_sigma_factor),
         "car_gain_sum_by_solve_on_calibration_frames": gains,

@@ -306,7 +306,9 @@ def test_loadtest_against_a_live_server(server: str, tmp_path) -> None:
 
 def test_open_loop_rate_is_kept(server: str, tmp_path) -> None:
     out = tmp_path / "rate"
-    args = ["loadtest", server, "--concurrency", "2", "--rate", "10", "--requests", "8"]
+    # one client per arrival: the schedule must not wait on the server's latency (with 2
+    # clients, answers slower than 0.2 s on a busy machine held the rate under 8 rps)
+    args = ["loadtest", server, "--concurrency", "8", "--rate", "10", "--requests", "8"]
     assert cli.main([*args, "--warmup", "0", "--out", str(out)]) == 0
     (level,) = json.loads((out / "loadtest.json").read_text())["levels"]
     assert level["rate_rps"] == 10.0 and level["requests"] == 8
