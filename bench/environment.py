@@ -2,7 +2,7 @@
 
 The same model file scores differently under other library versions. OpenCV 5.1's bilinear
 ``warpAffine`` (the letterbox) differs from 4.14's by up to 5 grey levels on 11% of a real
-frame's input pixels (PNG decoding is identical), and that moved the default model's
+frame's input pixels (PNG decoding is identical), and that moved stage 13's int8 file's
 real-frame Car 2D@0.7 from 7.00 to 5.00 (one car in 11 frames); ONNX Runtime 1.24 and 1.32
 gave identical numbers. A report is comparable only with one measured under the same versions.
 """
