@@ -74,10 +74,13 @@ class DecodeConfig:
     # low-score detections (kept for recall) would otherwise pull real objects around.
     pair_score_threshold: float = 0.0
     sigma_scale: SigmaScale = SigmaScale()
-    # score = heatmap peak x exp(-depth_confidence * sigma_z / z): detections ranked by how
-    # sure their depth is, too (0: the heatmap alone, the paper's). ``monopair calibrate``
-    # measures the value and stores it in the model (``monopair.scoring``).
+    # score = heatmap peak x exp(-depth_confidence * sigma_z / z_ref): detections ranked by how
+    # sure their depth is, too (0: the heatmap alone, the paper's). z_ref is the object's own
+    # depth (None: the relative depth error) or ``depth_reference`` metres (the absolute error:
+    # far, unsure objects rank lower still). ``monopair calibrate`` measures both and stores
+    # them in the model (``monopair.scoring``).
     depth_confidence: float = 0.0
+    depth_reference: float | None = None
     # Class-wise 2D NMS: of two boxes of one class overlapping by more than this IoU only the
     # higher-scored is kept (None: the 3x3 peak rule alone, the paper's). Measured per model
     # by ``monopair calibrate`` (``monopair.scoring``).
@@ -150,8 +153,9 @@ def decode(
     rot = _gather(outputs, "orientation", pos)
     sigma_z = _gather(outputs, "sigma_depth", pos)[:, 0] * config.sigma_scale.depth
     sigma_uv = _gather(outputs, "sigma_offset_3d", pos)[:, 0] * config.sigma_scale.offset_3d
+    reference = depth if config.depth_reference is None else config.depth_reference
     with np.errstate(divide="ignore", invalid="ignore"):
-        scores = scores * np.exp(-config.depth_confidence * sigma_z / depth)
+        scores = scores * np.exp(-config.depth_confidence * sigma_z / reference)
 
     inverse = np.linalg.inv(input_affine)
     scale = float(input_affine[0, 0])

@@ -96,6 +96,13 @@ class ModelInfo:
         return float(self.scoring.get("depth_confidence", 0.0))
 
     @property
+    def depth_reference(self) -> float | None:
+        """``DecodeConfig.depth_reference`` as ``monopair calibrate`` measured it (None: the
+        object's own depth, when unmeasured)."""
+        value = self.scoring.get("depth_reference")
+        return None if value is None else float(value)
+
+    @property
     def nms_iou(self) -> float | None:
         """``DecodeConfig.nms_iou`` as ``monopair calibrate`` measured it (None: no NMS beyond
         the 3x3 peak rule, when unmeasured)."""
@@ -125,6 +132,14 @@ def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, d
             raise ValueError(
                 f"scoring.{key} must be a finite number in [0, {upper:g}], got {value!r}"
             )
+    reference = scoring.get("depth_reference")
+    if reference is not None and not (
+        isinstance(reference, int | float) and not isinstance(reference, bool)
+        and math.isfinite(reference) and reference > 0
+    ):  # fmt: skip
+        raise ValueError(
+            f"scoring.depth_reference must be null or a positive number, got {reference!r}"
+        )
     nms = scoring.get("nms_iou")
     if nms is not None and not (
         isinstance(nms, int | float) and not isinstance(nms, bool) and 0 < nms <= 1
@@ -238,6 +253,7 @@ def describe(info: ModelInfo) -> dict:
         "sigma_scale": json.loads(info.sigma_scale.to_json()),
         "scoring": info.scoring,
         "depth_confidence": info.depth_confidence,
+        "depth_reference": info.depth_reference,
         "nms_iou": info.nms_iou,
         "score_threshold": info.score_threshold,
         "version": info.metadata.get("version", ""),

@@ -17,9 +17,11 @@ model's ONNX metadata.
    recorded.
 
 Then the score's depth confidence is chosen on the calibration frames: the detector's score
-becomes the heatmap peak x exp(-c sigma_z / z) (``DecodeConfig.depth_confidence``), so that
-detections whose depth the network is unsure of rank lower; c is the candidate of
-``DEPTH_CONFIDENCES`` (0: the heatmap alone) with the largest moderate+hard Car AP there
+becomes the heatmap peak x exp(-c sigma_z / z_ref) (``DecodeConfig.depth_confidence``), so
+that detections whose depth the network is unsure of rank lower; z_ref is the object's own
+depth (the relative error) or a fixed 20 m (the absolute error, ``depth_reference``), and
+(c, z_ref) is the candidate of ``DEPTH_CONFIDENCES`` (c 0: the heatmap alone) with the
+largest moderate+hard Car AP there
 (BEV/3D and 2D, refinement off). Under it, the class-wise 2D NMS IoU
 (``DecodeConfig.nms_iou``) is chosen the same way from ``NMS_IOUS`` (None: the 3x3 peak rule
 alone): at low thresholds one car can give two peaks. Both are measured on the val frames,
@@ -37,9 +39,10 @@ the largest gain there, and the refinement uses it; steps 2-3 are measured with 
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
 (``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z], "delta": {...},
-"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "nms_iou": iou,
-"score_threshold": t, "delta": {...}, "nms_delta": {...}, ...}``), ``monopair.calibration``
-(coverage report). Needs the ``onnx`` package (train extra) to rewrite the file.
+"frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "depth_reference":
+z_ref or null, "nms_iou": iou, "score_threshold": t, "delta": {...}, "nms_delta": {...},
+...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package (train
+extra) to rewrite the file.
 """
 
 from __future__ import annotations
@@ -256,8 +259,14 @@ def refinement_verdict(reports: dict, frames: int) -> dict:
             "frames": frames}  # fmt: skip
 
 
-# candidates for DecodeConfig.depth_confidence (0: the heatmap score alone, the paper's)
-DEPTH_CONFIDENCES = (0.0, 5.0, 10.0, 20.0, 40.0)
+# candidates for (DecodeConfig.depth_confidence, DecodeConfig.depth_reference): the heatmap
+# score alone (the paper's), the relative depth error's c (reference None: the object's own
+# depth) and the absolute error's, against 20 m (stage 13, held-out val: absolute c 5 +6 BEV/3D
+# and -3.3 2D@0.7 against relative c 10)
+DEPTH_CONFIDENCES = (
+    (0.0, None), (5.0, None), (10.0, None), (20.0, None), (40.0, None),
+    (2.5, 20.0), (5.0, 20.0), (10.0, 20.0),
+)  # fmt: skip
 # candidates for DecodeConfig.nms_iou (None: the 3x3 peak rule alone, the paper's)
 NMS_IOUS = (None, 0.8, 0.7, 0.6, 0.5)
 # the cells the score's settings are chosen by: the refinement's, plus Car 2D@0.7 (the score
@@ -265,26 +274,43 @@ NMS_IOUS = (None, 0.8, 0.7, 0.6, 0.5)
 SCORE_CELLS = (*CELLS, ("strict", "bbox"))
 
 
+def depth_score(confidence: float, reference: float | None) -> dict[str, float | None]:
+    """The scoring entries of one ``DEPTH_CONFIDENCES`` candidate."""
+    return {"depth_confidence": confidence, "depth_reference": reference}
+
+
+def setting_name(entries: dict[str, float | None]) -> str:
+    """How a candidate is named in the recorded sums: ``none``/``0.7`` (NMS), ``10`` (relative
+    depth confidence), ``5@20m`` (absolute, against 20 m)."""
+    value = next(iter(entries.values()))
+    name = "none" if value is None else f"{value:g}"
+    reference = entries.get("depth_reference")
+    return name if reference is None else f"{name}@{reference:g}m"
+
+
 def set_scoring(detector: Detector, **entries: float | None) -> None:
-    """Put score settings (``depth_confidence``, ``nms_iou``) in force, the others kept."""
+    """Put score settings (``depth_confidence``, ``depth_reference``, ``nms_iou``) in force, the
+    others kept."""
     info = detector.model.info
     info.scoring = info.scoring | entries
 
 
 def choose_score_setting(
-    train: Frames, options: PipelineOptions, key: str, candidates: tuple
-) -> tuple[Any, dict[str, float]]:
-    """Of ``candidates`` for the score setting ``key``, the one whose detections of the
-    calibration frames score best: the largest sum of the moderate+hard ``SCORE_CELLS``,
-    refinement off. Left in force; also every candidate's sum."""
-    sums = {}
-    for value in candidates:
-        set_scoring(train.detector, **{key: value})
+    train: Frames, options: PipelineOptions, candidates: list[dict[str, float | None]]
+) -> tuple[dict[str, float | None], dict[str, float]]:
+    """Of ``candidates`` (scoring entries), the one whose detections of the calibration frames
+    score best: the largest sum of the moderate+hard ``SCORE_CELLS``, refinement off. Left in
+    force; also every candidate's sum, by ``setting_name``."""
+    sums = []
+    for entries in candidates:
+        set_scoring(train.detector, **entries)
         report = evaluate_val(train, options, refine=False)
-        sums[value] = sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in SCORE_CELLS)
-    best = max(sums, key=lambda value: sums[value])  # ties: the first, the paper's
-    set_scoring(train.detector, **{key: best})
-    return best, {"none" if v is None else f"{v:g}": round(total, 3) for v, total in sums.items()}
+        sums.append(sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in SCORE_CELLS))
+    best = candidates[int(np.argmax(sums))]  # ties: the first, the paper's
+    set_scoring(train.detector, **best)
+    return best, {
+        setting_name(e): round(total, 3) for e, total in zip(candidates, sums, strict=True)
+    }
 
 
 # the heatmap score threshold the service used before the depth confidence (CenterNet's 0.3):
@@ -306,13 +332,15 @@ def matched_car_scores(frames: Frames, options: PipelineOptions) -> NDArray:
     return np.sort(np.asarray(scores))[::-1]
 
 
-def recommended_threshold(train: Frames, options: PipelineOptions, chosen: float) -> dict:
+def recommended_threshold(
+    train: Frames, options: PipelineOptions, chosen: dict[str, float | None]
+) -> dict:
     """The score threshold that keeps the Car recall heatmap >= ``HEATMAP_THRESHOLD`` had on
-    the calibration frames, under the depth confidence ``chosen`` (rounded down to 0.01, at
-    least ``options.score_threshold``); leaves ``chosen`` in force."""
-    set_scoring(train.detector, depth_confidence=0.0)
+    the calibration frames, under the depth score ``chosen`` (``depth_score`` entries; rounded
+    down to 0.01, at least ``options.score_threshold``); leaves ``chosen`` in force."""
+    set_scoring(train.detector, **depth_score(0.0, None))
     kept = int(np.sum(matched_car_scores(train, options) >= HEATMAP_THRESHOLD))
-    set_scoring(train.detector, depth_confidence=chosen)
+    set_scoring(train.detector, **chosen)
     scores = matched_car_scores(train, options)
     floor = float(options.score_threshold or 0.0)
     threshold = (
@@ -326,17 +354,19 @@ def recommended_threshold(train: Frames, options: PipelineOptions, chosen: float
 def scoring_record(
     val: Frames, options: PipelineOptions, chosen: dict, sums: dict
 ) -> tuple[dict, dict]:
-    """``monopair.scoring``: the ``chosen`` settings (depth confidence, NMS IoU), the sums they
+    """``monopair.scoring``: the ``chosen`` settings (depth confidence and reference, NMS IoU),
+    the sums they
     were chosen by, and on the held-out frames the AP change of both against the paper's
     score (the heatmap alone, no NMS) and of the NMS alone (BEV/3D cells, plus Car 2D@0.7);
     and the held-out report with them (refinement off). Leaves ``chosen`` in force."""
     reports = {}
-    for name, confidence, nms in (
-        ("paper", 0.0, None),
-        ("no_nms", chosen["depth_confidence"], None),
-        ("chosen", chosen["depth_confidence"], chosen["nms_iou"]),
+    chosen_depth = depth_score(chosen["depth_confidence"], chosen["depth_reference"])
+    for name, depth, nms in (
+        ("paper", depth_score(0.0, None), None),
+        ("no_nms", chosen_depth, None),
+        ("chosen", chosen_depth, chosen["nms_iou"]),
     ):
-        set_scoring(val.detector, depth_confidence=confidence, nms_iou=nms)
+        set_scoring(val.detector, **depth, nms_iou=nms)
         reports[name] = evaluate_val(val, options, refine=False)
     record = dict(chosen)
     for key, before in (("delta", "paper"), ("nms_delta", "no_nms")):
@@ -459,11 +489,13 @@ def main(args: argparse.Namespace) -> int:
     detector.model.info.scoring = {}  # the sigmas are fitted on the heatmap's ranking
     base, raw = fit_scales(train, options)
     set_scale(detector, base)
-    chosen, sums = {}, {}
-    for key, candidates in (("depth_confidence", DEPTH_CONFIDENCES), ("nms_iou", NMS_IOUS)):
-        # each left in force for the next
-        chosen[key], sums[key] = choose_score_setting(train, options, key, candidates)
-    threshold = recommended_threshold(train, options, chosen["depth_confidence"])
+    depth, sums_depth = choose_score_setting(
+        train, options, [depth_score(c, r) for c, r in DEPTH_CONFIDENCES]
+    )  # left in force while the NMS is chosen
+    nms, sums_nms = choose_score_setting(train, options, [{"nms_iou": v} for v in NMS_IOUS])
+    chosen = depth | nms
+    sums = {"depth_confidence": sums_depth, "nms_iou": sums_nms}
+    threshold = recommended_threshold(train, options, depth)
     solve, gains = choose_solve(train, options, base)  # leaves ``base`` in force
     scoring, report_off = scoring_record(val, options, chosen, sums)
     scoring |= threshold
@@ -490,7 +522,7 @@ def main(args: argparse.Namespace) -> int:
     write_metadata(model, Path(args.out or model), entries)
     print(f"sigma scales: {scale.to_json()}")
     print(
-        f"score: depth confidence {chosen['depth_confidence']:g}, NMS IoU {chosen['nms_iou']} "
+        f"score: depth confidence {setting_name(depth)}, NMS IoU {chosen['nms_iou']} "
         f"(Car moderate+hard sums on the calibration frames: {sums}); on val against the "
         f"paper's score {scoring['car_gain_sum']:+.2f} (2D@0.7 "
         f"{scoring['delta']['Car']['bbox@0.7']}), of the NMS alone "

@@ -113,7 +113,7 @@ class Detector:
 
     def decode_config(self, options: PipelineOptions) -> DecodeConfig:
         """How ``postprocess`` decodes under ``options``: theirs plus the model's measured
-        facts (training focal, sigma scales, depth confidence, NMS, recommended threshold)."""
+        facts (training focal, sigma scales, depth confidence and reference, NMS, recommended threshold)."""
         info = self.model.info
         return DecodeConfig(
             score_threshold=self.score_threshold(options),
@@ -123,6 +123,7 @@ class Detector:
             pair_score_threshold=options.pair_score_threshold,
             sigma_scale=info.sigma_scale,
             depth_confidence=info.depth_confidence,
+            depth_reference=info.depth_reference,
             nms_iou=info.nms_iou,
         )
 

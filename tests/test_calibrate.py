@@ -166,6 +166,16 @@ def test_the_score_uses_the_depth_confidence_the_model_records(tmp_path):
     for bad in (-1.0, "x", None, True, float("inf")):
         with pytest.raises(ModelError, match="bad calibration metadata.*depth_confidence"):
             Detector(model_with({"depth_confidence": bad}))
+    # against a fixed depth: the absolute depth error ranks
+    absolute = Detector(model_with({"depth_confidence": 5.0, "depth_reference": 20.0}))
+    assert describe(absolute.model.info)["depth_reference"] == 20.0
+    assert describe(ranked_model.model.info)["depth_reference"] is None
+    by_metres = absolute.postprocess(outputs, affine, (1242, 375), camera, options).detections
+    expected = np.sort(plain.score * np.exp(-5.0 * plain.sigma_depth / 20.0))[::-1]
+    assert by_metres.score == pytest.approx(expected)
+    for bad in (0, -20.0, "20", True, float("nan")):
+        with pytest.raises(ModelError, match="bad calibration metadata.*depth_reference"):
+            Detector(model_with({"depth_confidence": 5.0, "depth_reference": bad}))
     # the recommended threshold is the default of every request that gives none
     assert detector.score_threshold(PipelineOptions()) == 0.3  # unmeasured: the old default
     recommending = Detector(model_with({"depth_confidence": 10.0, "score_threshold": 0.17}))
@@ -216,7 +226,7 @@ def test_val_is_measured_with_every_fitted_scale_applied(tmp_path):
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
 def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
     pytest.importorskip("onnx")
-    from monopair.calibrate import DEPTH_CONFIDENCES, NMS_IOUS
+    from monopair.calibrate import DEPTH_CONFIDENCES, NMS_IOUS, depth_score, setting_name
     from monopair.cli import main
     from monopair.pipeline import Detector
 
@@ -227,10 +237,15 @@ def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
     assert main([*args, "--train-frames", "3", "--json", str(report)]) == 0
     scoring = json.loads(report.read_text())["scoring"]
     sums = scoring["car_sum_by_setting_on_calibration_frames"]["depth_confidence"]
-    assert set(sums) == {f"{value:g}" for value in DEPTH_CONFIDENCES}
+    names = [setting_name(depth_score(c, r)) for c, r in DEPTH_CONFIDENCES]
+    assert list(sums) == names and "10" in names and "5@20m" in names
     # the best sum wins; ties go to the first candidate (the heatmap score alone)
-    best = next(value for value in DEPTH_CONFIDENCES if sums[f"{value:g}"] == max(sums.values()))
-    assert scoring["depth_confidence"] == best
+    best = next(
+        c_ref
+        for c_ref, n in zip(DEPTH_CONFIDENCES, names, strict=True)
+        if sums[n] == max(sums.values())
+    )
+    assert (scoring["depth_confidence"], scoring["depth_reference"]) == best
     nms_sums = scoring["car_sum_by_setting_on_calibration_frames"]["nms_iou"]
     names = ["none" if v is None else f"{v:g}" for v in NMS_IOUS]
     assert list(nms_sums) == names
@@ -243,7 +258,7 @@ def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
     # the recommended threshold: never under calibrate's own (0.1), recorded with its rule
     assert 0.1 <= scoring["score_threshold"] <= 1.0 and scoring["heatmap_threshold"] == 0.3
     info = Detector(out).model.info
-    assert info.depth_confidence == best and info.scoring == scoring
+    assert (info.depth_confidence, info.depth_reference) == best and info.scoring == scoring
     assert info.nms_iou == best_nms
     assert info.score_threshold == scoring["score_threshold"]
 
@@ -262,11 +277,12 @@ def test_recommended_threshold_keeps_the_cars_the_heatmap_found(monkeypatch):
         return np.array([0.6, 0.3, 0.228, 0.15, 0.1] if ranked else [0.9, 0.5, 0.35, 0.2])
 
     monkeypatch.setattr(calibrate, "matched_car_scores", matched)
-    found = calibrate.recommended_threshold(frames, PipelineOptions(score_threshold=0.1), 10.0)
+    chosen = calibrate.depth_score(10.0, None)
+    found = calibrate.recommended_threshold(frames, PipelineOptions(score_threshold=0.1), chosen)
     # three cars at heatmap >= 0.3; the third best ranked score, rounded down
     assert found["cars_found_at_heatmap_threshold"] == 3 and found["score_threshold"] == 0.22
-    assert info.scoring == {"depth_confidence": 10.0}  # the chosen confidence stays in force
-    floor = calibrate.recommended_threshold(frames, PipelineOptions(score_threshold=0.25), 10.0)
+    assert info.scoring == chosen  # the chosen depth score stays in force
+    floor = calibrate.recommended_threshold(frames, PipelineOptions(score_threshold=0.25), chosen)
     assert floor["score_threshold"] == 0.25  # never under the threshold calibrate decoded at
 
 

@@ -80,6 +80,24 @@ def test_depth_confidence_ranks_sure_depths_first_and_thresholds_the_final_score
     assert len(none) == 0
 
 
+def test_depth_reference_ranks_far_unsure_depths_below_near_sure_ones():
+    # the same relative depth error (sigma_z / z = 0.1) at 10 m and at 40 m
+    out = with_peaks(dense_outputs(), [(0, 20, 40), (0, 20, 80)])
+    out["depth"][0, 0, 20, 80], out["sigma_depth"][0, 0, 20, 80] = 40.0, 4.0
+    out["heatmap"][0, 0, 20, 80] = 0.95  # the far one has the better heatmap peak
+    calib = Calibration(P)
+    relative = DecodeConfig(score_threshold=0.1, depth_confidence=5.0)
+    by_relative, _ = decode(out, LAYOUT, calib, AFFINE, (1242, 375), relative)
+    assert by_relative.depth.tolist() == pytest.approx([40.0, 10.0])  # the heatmap decides
+    absolute = replace(relative, depth_reference=20.0)
+    by_absolute, _ = decode(out, LAYOUT, calib, AFFINE, (1242, 375), absolute)
+    # score = peak x exp(-5 sigma_z / 20 m): the sure metre beats the unsure four
+    assert by_absolute.depth.tolist() == pytest.approx([10.0, 40.0])
+    assert by_absolute.score.tolist() == pytest.approx(
+        [0.9 * np.exp(-5.0 / 20.0), 0.95 * np.exp(-20.0 / 20.0)]
+    )
+
+
 def test_nms_drops_the_weaker_copy_of_a_car_before_pairs_are_formed():
     # two Car peaks two cells apart (20-cell boxes: IoU 0.82) and a third car far away
     out = with_peaks(dense_outputs(), [(0, 20, 40), (0, 20, 42), (0, 20, 100)])
