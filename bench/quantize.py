@@ -27,7 +27,7 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -374,17 +374,27 @@ def quantize_int8(
     OnnxModel(out_path)  # the result must load and validate like any export
 
 
+class BranchAgreement(NamedTuple):
+    """How closely one branch of a candidate model follows the reference's."""
+
+    error: float  # max |candidate - reference| / peak, the worst batch
+    peak: float  # max |reference| over all batches
+
+
 def output_agreement(
     reference: OnnxModel, candidate: OnnxModel, batches: Sequence[NDArray[np.uint8]]
-) -> dict[str, float]:
-    """Per branch: max |candidate - reference| over ``batches``, relative to max |reference|."""
-    worst: dict[str, float] = {}
+) -> dict[str, BranchAgreement]:
+    """Per branch: max |candidate - reference| over ``batches``, relative to max |reference|
+    of that batch, and the reference's peak."""
+    worst: dict[str, BranchAgreement] = {}
     for batch in batches:
         ref, got = reference.run(batch), candidate.run(batch)
         for branch in reference.layout.branches:
             a, b = ref[branch.name].astype(np.float64), got[branch.name].astype(np.float64)
-            err = float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(a))), 1e-12))
-            worst[branch.name] = max(worst.get(branch.name, 0.0), err)
+            peak = float(np.max(np.abs(a)))
+            err = float(np.max(np.abs(a - b)) / max(peak, 1e-12))
+            was = worst.get(branch.name, BranchAgreement(0.0, 0.0))
+            worst[branch.name] = BranchAgreement(max(was.error, err), max(was.peak, peak))
     return worst
 
 
@@ -479,7 +489,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         check = [rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(2)]
     if args.out_fused:
         err = output_agreement(reference, OnnxModel(args.out_fused), check)
-        print(f"wrote {args.out_fused}; worst relative error vs fp32 {max(err.values()):.1e}")
+        worst = max(a.error for a in err.values())
+        print(f"wrote {args.out_fused}; worst relative error vs fp32 {worst:.1e}")
     if args.out_int8:
         images = split_images(Path(args.data), args.split, args.frames)
         quantize_int8(
@@ -487,8 +498,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         err = output_agreement(reference, OnnxModel(args.out_int8), check)
         print(f"wrote {args.out_int8} ({len(images)} calibration frames, {args.method})")
-        for name, value in err.items():
-            print(f"  {name:16s} max |int8 - fp32| / max |fp32| = {value:.3f}")
+        for name, a in err.items():
+            print(
+                f"  {name:16s} max |int8 - fp32| / max |fp32| = {a.error:.3f} (max |fp32| {a.peak:.3g})"
+            )
     return 0
 
 

@@ -28,6 +28,7 @@ from bench.latency import (  # noqa: E402
 )
 from bench.quantize import (  # noqa: E402
     TOP_LEVEL,
+    BranchAgreement,
     accuracy_verdict,
     calibration_batches,
     find_head_chains,
@@ -177,18 +178,13 @@ def _upstream(proto: onnx.ModelProto, tensor: str, stop: set[str]) -> list[onnx.
     return path
 
 
-def _with_signal(err: dict[str, float], reference: OnnxModel, batches) -> dict[str, float]:
-    """The agreement of the branches whose fp32 output reaches 0.05 (heatmap, depth and
+def _with_signal(agreement: dict[str, BranchAgreement]) -> dict[str, float]:
+    """The errors of the branches whose fp32 output reaches 0.05 (heatmap, depth and
     dimensions, which have priors). The untrained tiny net's zero-centred regression heads
     output ~1e-5 to 1e-2, below one int8 step of the shared features, so their error relative
     to their own range is noise: 0.2-0.96 under ONNX Runtime 1.24-1.32 alike. 8-bit
     activations keep a branch with signal within a few percent; garbage would not."""
-    peak = {name: 0.0 for name in err}
-    for batch in batches:
-        for name, value in reference.run(batch).items():
-            if name in peak:
-                peak[name] = max(peak[name], float(np.max(np.abs(value))))
-    kept = {name: e for name, e in err.items() if peak[name] >= 0.05}
+    kept = {name: a.error for name, a in agreement.items() if a.peak >= 0.05}
     assert {"heatmap", "depth", "dimensions"} <= set(kept)
     return kept
 
@@ -238,7 +234,7 @@ def test_int8_quantises_the_convs_but_not_the_regressions(tiny_model, scene_imag
     batches = list(calibration_batches(scene_images, size))
     err = output_agreement(OnnxModel(tiny_model), model, batches)
     assert set(err) == {b.name for b in model.layout.branches}
-    assert max(_with_signal(err, OnnxModel(tiny_model), batches).values()) < 0.25
+    assert max(_with_signal(err).values()) < 0.25
 
 
 @pytest.mark.parametrize("fuse", [True, False], ids=["fused", "unfused"])
@@ -262,7 +258,7 @@ def test_int8_keeps_the_graphs_own_ops_float(tiny_flip_model, scene_images, tmp_
     size = (model.layout.input_width, model.layout.input_height)
     batches = list(calibration_batches(scene_images, size))
     err = output_agreement(OnnxModel(tiny_flip_model), model, batches)
-    assert max(_with_signal(err, OnnxModel(tiny_flip_model), batches).values()) < 0.25
+    assert max(_with_signal(err).values()) < 0.25
 
 
 def test_int8_leaves_the_layers_it_is_told_to_keep_fp32(tiny_model, scene_images, tmp_path):
