@@ -43,6 +43,10 @@ Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.ref
 z_ref or null, "nms_iou": iou, "score_threshold": t, "delta": {...}, "nms_delta": {...},
 ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package (train
 extra) to rewrite the file.
+
+``--refinement-only`` keeps all of that and measures step 3's refinement verdict again with the
+given file's outputs (``remeasure_refinement``): ``scripts/build_model.sh`` runs it on the int8
+file, whose outputs differ from the fp32 file's the calibration was fitted on.
 """
 
 from __future__ import annotations
@@ -474,8 +478,47 @@ def run_solve(
     return SolveRun(scale, ratios, verdict)
 
 
+def remeasure_refinement(args: argparse.Namespace) -> int:
+    """``--refinement-only``: the refinement default measured again on ``--val-split`` with
+    this file's own outputs, everything else the model records (sigma scales, score, solve)
+    kept. For the int8 file of a calibrated fp32 export: it copies the fp32 file's verdict,
+    but its outputs differ, and so can the refinement's value."""
+    model = Path(args.model)
+    detector = Detector(model)
+    before = detector.model.info.refinement
+    if "weighting" not in before:
+        raise SystemExit(
+            f"{model} records no calibration to keep (monopair.refinement has no solve): "
+            "run monopair calibrate without --refinement-only first"
+        )
+    ds = KittiDataset(Path(args.data))
+    options = PipelineOptions(score_threshold=args.score_threshold)
+    val_ids = ds.frames(args.val_split)[: args.val_frames]
+    val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
+    reports = {
+        refine: evaluate_val(val, options, refine=refine == "on") for refine in ("off", "on")
+    }
+    verdict = before | refinement_verdict(reports, len(val_ids))
+    verdict["calibrated_file_verdict"] = {k: before.get(k) for k in ("default", "car_gain_sum")}
+    write_metadata(
+        model,
+        Path(args.out or model),
+        {f"{METADATA_PREFIX}refinement": json.dumps(verdict, sort_keys=True)},
+    )
+    print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
+    print(
+        f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']};"
+        f" the calibrated file's: {before.get('default')}, {before.get('car_gain_sum')})"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps({"refinement": verdict}, indent=1))
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
     """Handler of ``monopair calibrate``."""
+    if args.refinement_only:
+        return remeasure_refinement(args)
     model = Path(args.model)
     detector = Detector(model)
     ds = KittiDataset(Path(args.data))

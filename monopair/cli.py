@@ -199,6 +199,12 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--score-threshold", type=float, default=0.1)
     p.add_argument("--out", default=None, help="write the calibrated model here instead")
     p.add_argument("--json", default=None, help="also write the report here")
+    p.add_argument(
+        "--refinement-only",
+        action="store_true",
+        help="keep the recorded calibration; measure only the refinement default on --val-split "
+        "(for the int8 file of a calibrated export)",
+    )
     p.set_defaults(handler=_lazy("monopair.calibrate:main"))
 
 

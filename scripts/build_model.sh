@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # From a training checkpoint to the committed default model, measured (the model card's
-# numbers): export, calibrate the sigmas and decide the refinement default, int8, accuracy.
+# numbers): export, calibrate the sigmas and decide the refinement default, int8, the int8
+# file's own refinement default, accuracy.
 #   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 [REAL_DEV_ROOT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,6 +26,11 @@ if [ -n "$real" ]; then real_args=(--real "$real"); fi
 # with only those fp32, stage 7 lost 1.04 3D@0.5 (refinement off), with 0-4 fp32 none
 $py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8" \
     --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-4]/'
+# The served file's refinement default from its own outputs on the held-out half (the rest of
+# the calibration stays the fp32 file's): stage 18's fp32 file lost 0.22 there, its int8 file
+# gained (model card, "Stage 18")
+.venv/bin/monopair calibrate "$int8" --refinement-only --data "$data" \
+    --val-split configs/splits/val_eval.txt --json docs/refinement_int8.json
 # The int8 model is the one served (models.runtime.DEFAULT_MODEL): the full val is its
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
     --model "$int8" --json docs/accuracy.json | tee runs/accuracy_int8.md

@@ -305,3 +305,44 @@ def test_refined_posterior_sigma_carries_the_models_location_scale():
     np.testing.assert_allclose(scaled.sigma_location[r], plain.sigma_location[r] * scale)
     np.testing.assert_array_equal(scaled.sigma_location[~r], plain.sigma_location[~r])
     np.testing.assert_array_equal(scaled.location, plain.location)
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_path):
+    pytest.importorskip("onnx")
+    from kitti.dataset import KittiDataset
+    from models.runtime import METADATA_PREFIX
+    from monopair.calibrate import Frames, evaluate_val, refinement_verdict, write_metadata
+    from monopair.cli import main
+    from monopair.pipeline import Detector, PipelineOptions
+
+    root = tmp_path / "d"
+    assert main(["synth", str(root), "--frames", "5", "--seed", "4", "--workers", "1"]) == 0
+    # the verdict the file copies says the opposite of what its own outputs will measure
+    shipped = Detector(DEFAULT_MODEL).model.info
+    ds = KittiDataset(root)
+    frames = Frames(Detector(DEFAULT_MODEL), ds, ds.frames("val"), "infer")
+    options = PipelineOptions(score_threshold=0.1)
+    reports = {r: evaluate_val(frames, options, refine=r == "on") for r in ("off", "on")}
+    measured = refinement_verdict(reports, len(frames.frames))
+    copied = shipped.refinement | {"default": not measured["default"], "car_gain_sum": 99.0}
+    model = tmp_path / "int8.onnx"
+    write_metadata(DEFAULT_MODEL, model, {f"{METADATA_PREFIX}refinement": json.dumps(copied)})
+    args = ["calibrate", str(model), "--data", str(root), "--refinement-only"]
+    assert main([*args, "--json", str(tmp_path / "r.json")]) == 0
+    info = Detector(model).model.info
+    assert info.refine_default == measured["default"]
+    assert info.refinement["delta"] == measured["delta"]
+    assert info.refinement["calibrated_file_verdict"] == {
+        "default": copied["default"],
+        "car_gain_sum": 99.0,
+    }
+    # the calibration it was made with is kept: the solve, the sigma scales, the score
+    assert info.refine_weighting == shipped.refine_weighting
+    assert info.refinement["pair_sigma_factor"] == shipped.refinement["pair_sigma_factor"]
+    assert info.sigma_scale == shipped.sigma_scale and info.scoring == shipped.scoring
+    # a file with no calibration to keep is refused with a reason
+    bare = tmp_path / "bare.onnx"
+    write_metadata(DEFAULT_MODEL, bare, {f"{METADATA_PREFIX}refinement": "{}"})
+    with pytest.raises(SystemExit, match="no calibration to keep"):
+        main(["calibrate", str(bare), "--data", str(root), "--refinement-only"])
