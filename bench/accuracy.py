@@ -126,11 +126,13 @@ def real_report(root: Path, detector: Detector, threshold: float, default_thresh
     for name, pred in (("off", off), ("on", on)):
         rep = evaluate_kitti(gt, pred, frames)["Car"]
         fps = [false_positives(gt[f], pred[f], default_threshold) for f in frames]
+        found = np.sum([car_recall(gt[f], pred[f], default_threshold) for f in frames], axis=0)
         out[name] = {
             "car_2d_ap40_0.7": rep["strict"]["bbox"]["AP40"],
             "car_bev_ap40_0.5": rep["loose"]["bev"]["AP40"],
             "car_3d_ap40_0.5": rep["loose"]["3d"]["AP40"],
             "fp_per_frame": float(np.mean(fps)),
+            "car_recall": float(found[0] / max(found[1], 1)),  # at the default threshold
         }
     out["sweep_off"] = threshold_sweep(gt, off, frames)
     out["size_bias_off"] = size_bias(gt, off, frames)
@@ -140,7 +142,8 @@ def real_report(root: Path, detector: Detector, threshold: float, default_thresh
 def real_table(rendered_off: dict, rendered_on: dict, real: dict) -> str:
     """Rendered val beside the real frames, Car AP40 moderate."""
     lines = [
-        "| data | refinement | Car 2D@0.7 M | Car BEV@0.5 M | Car 3D@0.5 M | Car 3D@0.7 M | FP/frame |",
+        "| data | refinement | Car 2D@0.7 M | Car BEV@0.5 M | Car 3D@0.5 M | Car 3D@0.7 M "
+        "| Car recall / FP per frame |",
         "|---|---|---|---|---|---|---|",
     ]
     for name, rep in (("off", rendered_off), ("on", rendered_on)):
@@ -155,7 +158,7 @@ def real_table(rendered_off: dict, rendered_on: dict, real: dict) -> str:
         lines.append(
             f"| real ({real['frames']} frames) | {name} | {r['car_2d_ap40_0.7'][1]:.2f} | "
             f"{r['car_bev_ap40_0.5'][1]:.2f} | {r['car_3d_ap40_0.5'][1]:.2f} | | "
-            f"{r['fp_per_frame']:.2f} |"
+            f"{100 * r['car_recall']:.0f}% / {r['fp_per_frame']:.2f} |"
         )
     return "\n".join(lines)
 

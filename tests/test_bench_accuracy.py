@@ -52,3 +52,40 @@ def test_reports_name_the_library_versions_they_were_measured_with():
     assert versions["onnxruntime"] == onnxruntime.__version__
     # the wheel's version has a fourth, build number, field: 5.1.0.95 is OpenCV 5.1.0
     assert versions["opencv-python-headless"].split(".")[:3] == cv2.__version__.split(".")[:3]
+
+
+def test_real_report_gives_recall_and_false_positives_at_the_default_threshold(tmp_path):
+    import pytest
+
+    from bench.accuracy import real_report, real_table
+    from kitti.dataset import KittiDataset
+    from models.runtime import DEFAULT_MODEL
+    from monopair.cli import main
+    from monopair.pipeline import Detector
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("default model not present")
+    root = tmp_path / "d"  # any labelled KITTI-layout root stands in for the real frames
+    assert main(["synth", str(root), "--frames", "3", "--seed", "5", "--workers", "1"]) == 0
+    report = real_report(root, Detector(DEFAULT_MODEL), 0.1, 0.25)
+    ds = KittiDataset(root)
+    gt = {f: ds.label(f) for f in ds.frames(None)}
+    assert report["default_score_threshold"] == 0.25
+    cars = sum(g.type == "Car" for labels in gt.values() for g in labels)
+    for mode in ("off", "on"):
+        recall = report[mode]["car_recall"]
+        assert 0.0 <= recall <= 1.0 and (recall * cars) == pytest.approx(round(recall * cars))
+    # the sweep's row at a threshold equal to the default gives the same recall (refinement off)
+    report_at_sweep_point = real_report(root, Detector(DEFAULT_MODEL), 0.1, 0.2)
+    row = next(r for r in report_at_sweep_point["sweep_off"] if r["threshold"] == 0.2)
+    assert report_at_sweep_point["off"]["car_recall"] == row["car_recall"]
+    assert report_at_sweep_point["off"]["fp_per_frame"] == row["fp_per_frame"]
+    table = real_table({"Car": _ap_cells()}, {"Car": _ap_cells()}, report)
+    assert (
+        f"{100 * report['off']['car_recall']:.0f}% / {report['off']['fp_per_frame']:.2f}" in table
+    )
+
+
+def _ap_cells() -> dict:
+    cell = {"AP40": [1.0, 2.0, 3.0]}
+    return {"strict": {"bbox": cell, "3d": cell}, "loose": {"bev": cell, "3d": cell}}
