@@ -21,11 +21,10 @@ becomes the heatmap peak x exp(-c sigma_z / z_ref) (``DecodeConfig.depth_confide
 that detections whose depth the network is unsure of rank lower; z_ref is the object's own
 depth (the relative error) or a fixed 20 m (the absolute error, ``depth_reference``), and
 (c, z_ref) is the candidate of ``DEPTH_CONFIDENCES`` (c 0: the heatmap alone) with the
-largest moderate+hard Car AP there
-(BEV/3D and 2D, refinement off). Under it, the class-wise 2D NMS IoU
-(``DecodeConfig.nms_iou``) is chosen the same way from ``NMS_IOUS`` (None: the 3x3 peak rule
-alone): at low thresholds one car can give two peaks. Both are measured on the val frames,
-against the paper's score (heatmap alone, no NMS) and the NMS against none. The score
+largest moderate+hard Car AP there (BEV/3D and 2D, refinement off). Under it, the class-wise
+2D NMS IoU (``DecodeConfig.nms_iou``) is chosen the same way from ``NMS_IOUS`` (None: the 3x3
+peak rule alone): at low thresholds one car can give two peaks. Both are measured on the val
+frames, against the paper's score (heatmap alone, no NMS) and the NMS against none. The score
 threshold recommended to the service is the one that keeps the Car recall that a heatmap
 threshold of 0.3 had on the calibration frames (the depth confidence lowers every score, so
 0.3 would now find fewer cars).
@@ -359,10 +358,9 @@ def scoring_record(
     val: Frames, options: PipelineOptions, chosen: dict, sums: dict
 ) -> tuple[dict, dict]:
     """``monopair.scoring``: the ``chosen`` settings (depth confidence and reference, NMS IoU),
-    the sums they
-    were chosen by, and on the held-out frames the AP change of both against the paper's
-    score (the heatmap alone, no NMS) and of the NMS alone (BEV/3D cells, plus Car 2D@0.7);
-    and the held-out report with them (refinement off). Leaves ``chosen`` in force."""
+    the sums they were chosen by, and on the held-out frames the AP change of both against the
+    paper's score (the heatmap alone, no NMS) and of the NMS alone (BEV/3D cells, plus Car
+    2D@0.7); and the held-out report with them (refinement off). Leaves ``chosen`` in force."""
     reports = {}
     chosen_depth = depth_score(chosen["depth_confidence"], chosen["depth_reference"])
     for name, depth, nms in (
