@@ -497,7 +497,11 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
         refine: evaluate_val(val, options, refine=refine == "on") for refine in ("off", "on")
     }
     verdict = before | refinement_verdict(reports, len(val_ids))
-    verdict["calibrated_file_verdict"] = {k: before.get(k) for k in ("default", "car_gain_sum")}
+    # run again on a file it already re-measured, the calibrated file's verdict stays the one kept
+    calibrated = before.get("calibrated_file_verdict") or {
+        k: before.get(k) for k in ("default", "car_gain_sum")
+    }
+    verdict["calibrated_file_verdict"] = calibrated
     write_metadata(
         model,
         Path(args.out or model),
@@ -506,7 +510,7 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
     print(
         f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']};"
-        f" the calibrated file's: {before.get('default')}, {before.get('car_gain_sum')})"
+        f" the calibrated file's: {calibrated['default']}, {calibrated['car_gain_sum']})"
     )
     if args.json:
         Path(args.json).write_text(json.dumps({"refinement": verdict}, indent=1))

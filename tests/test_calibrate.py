@@ -325,7 +325,8 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     options = PipelineOptions(score_threshold=0.1)
     reports = {r: evaluate_val(frames, options, refine=r == "on") for r in ("off", "on")}
     measured = refinement_verdict(reports, len(frames.frames))
-    copied = shipped.refinement | {"default": not measured["default"], "car_gain_sum": 99.0}
+    fp32_verdict = {k: v for k, v in shipped.refinement.items() if k != "calibrated_file_verdict"}
+    copied = fp32_verdict | {"default": not measured["default"], "car_gain_sum": 99.0}
     model = tmp_path / "int8.onnx"
     write_metadata(DEFAULT_MODEL, model, {f"{METADATA_PREFIX}refinement": json.dumps(copied)})
     args = ["calibrate", str(model), "--data", str(root), "--refinement-only"]
@@ -334,6 +335,12 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     assert info.refine_default == measured["default"]
     assert info.refinement["delta"] == measured["delta"]
     assert info.refinement["calibrated_file_verdict"] == {
+        "default": copied["default"],
+        "car_gain_sum": 99.0,
+    }
+    # measured again, the file keeps the calibrated file's verdict, not its own first one
+    assert main(args) == 0
+    assert Detector(model).model.info.refinement["calibrated_file_verdict"] == {
         "default": copied["default"],
         "car_gain_sum": 99.0,
     }
