@@ -90,6 +90,14 @@ class ModelInfo:
         return self.refinement.get("pair_sigma_factor", 1.0)
 
     @property
+    def refine_pair_score_threshold(self) -> float:
+        """``DecodeConfig.pair_score_threshold`` the refinement default was measured with:
+        only detections this confident join pairs (``monopair calibrate`` uses the
+        recommended score threshold); 0 (every detection, as older files were measured)
+        when unrecorded."""
+        return float(self.refinement.get("pair_score_threshold", 0.0))
+
+    @property
     def depth_confidence(self) -> float:
         """``DecodeConfig.depth_confidence`` as ``monopair calibrate`` measured it (0: the
         heatmap score alone, when unmeasured)."""
@@ -125,12 +133,17 @@ def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, d
     for key, value in (("refinement", refinement), ("scoring", scoring)):
         if not isinstance(value, dict):
             raise TypeError(f"{key} must be a JSON object, got {type(value).__name__}")
-    for key, upper in (("depth_confidence", float("inf")), ("score_threshold", 1.0)):
-        value = scoring.get(key, 0.0)
+    bounded = (
+        ("scoring", scoring, "depth_confidence", float("inf")),
+        ("scoring", scoring, "score_threshold", 1.0),
+        ("refinement", refinement, "pair_score_threshold", 1.0),
+    )
+    for group, entries, key, upper in bounded:
+        value = entries.get(key, 0.0)
         number = isinstance(value, int | float) and not isinstance(value, bool)
         if not number or not (math.isfinite(value) and 0 <= value <= upper):
             raise ValueError(
-                f"scoring.{key} must be a finite number in [0, {upper:g}], got {value!r}"
+                f"{group}.{key} must be a finite number in [0, {upper:g}], got {value!r}"
             )
     reference = scoring.get("depth_reference")
     if reference is not None and not (
@@ -250,6 +263,7 @@ def describe(info: ModelInfo) -> dict:
         "flip_test": info.flip_test,
         "refine_default": info.refine_default,
         "refinement": info.refinement,
+        "pair_score_threshold": info.refine_pair_score_threshold,
         "sigma_scale": json.loads(info.sigma_scale.to_json()),
         "scoring": info.scoring,
         "depth_confidence": info.depth_confidence,

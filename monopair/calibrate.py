@@ -34,10 +34,13 @@ Before steps 2-3 the solve is chosen on the calibration frames: each ``solver.We
 (``PAIR_SIGMA_FACTORS`` on all three axes of k^v, or with its y axis left out; the pair
 head's errors are correlated with the detections' own, so its constraint is worth less than
 independent sigmas say). The model records the one with
-the largest gain there, and the refinement uses it; steps 2-3 are measured with it.
+the largest gain there, and the refinement uses it; steps 2-3 are measured with it. Solves
+and verdict pair only the detections at or above the recommended score threshold
+(``paired_above``), as the model then records (``pair_score_threshold``) and the detector does.
 
 Metadata written: ``monopair.sigma_scale`` (``SigmaScale`` JSON), ``monopair.refinement``
-(``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z], "delta": {...},
+(``{"default": bool, "weighting": str, "pair_sigma_factor": [x, y, z],
+"pair_score_threshold": t, "delta": {...},
 "frames": N, ...}``), ``monopair.scoring`` (``{"depth_confidence": c, "depth_reference":
 z_ref or null, "nms_iou": iou, "score_threshold": t, "delta": {...}, "nms_delta": {...},
 ...}``), ``monopair.calibration`` (coverage report). Needs the ``onnx`` package (train
@@ -433,6 +436,14 @@ def solve_candidates() -> list[Solve]:
     ]
 
 
+def paired_above(options: PipelineOptions, score_threshold: float) -> PipelineOptions:
+    """``options`` with pairs (and so the refinement) among the detections at or above the
+    recommended ``score_threshold`` only: the paper's "effective objects". At the low
+    thresholds AP is measured with, unsure detections would otherwise join the graph and pull
+    real cars (model card: held-out gain +0.54 with every detection paired, +1.90 with these)."""
+    return replace(options, pair_score_threshold=score_threshold)
+
+
 def choose_solve(train: Frames, options: PipelineOptions, scale: SigmaScale) -> tuple[Solve, dict]:
     """The solve whose refinement gains most (moderate+hard Car cells) on the calibration
     frames, never on the frames it is reported on; also every candidate's gain."""
@@ -490,13 +501,16 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
             "run monopair calibrate without --refinement-only first"
         )
     ds = KittiDataset(Path(args.data))
-    options = PipelineOptions(score_threshold=args.score_threshold)
+    options = paired_above(
+        PipelineOptions(score_threshold=args.score_threshold), detector.model.info.score_threshold
+    )
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
     reports = {
         refine: evaluate_val(val, options, refine=refine == "on") for refine in ("off", "on")
     }
     verdict = before | refinement_verdict(reports, len(val_ids))
+    verdict["pair_score_threshold"] = options.pair_score_threshold
     # run again on a file it already re-measured, the calibrated file's verdict stays the one kept
     calibrated = before.get("calibrated_file_verdict") or {
         k: before.get(k) for k in ("default", "car_gain_sum")
@@ -541,12 +555,14 @@ def main(args: argparse.Namespace) -> int:
     chosen = depth | nms
     sums = {"depth_confidence": sums_depth, "nms_iou": sums_nms}
     threshold = recommended_threshold(train, options, depth)
-    solve, gains = choose_solve(train, options, base)  # leaves ``base`` in force
+    refining = paired_above(options, threshold["score_threshold"])
+    solve, gains = choose_solve(train, refining, base)  # leaves ``base`` in force
     scoring, report_off = scoring_record(val, options, chosen, sums)
     scoring |= threshold
-    run = run_solve(train, val, options, solve, base, report_off)
+    run = run_solve(train, val, refining, solve, base, report_off)
     scale, ratios = run.scale, run.ratios
     verdict: dict[str, Any] = run.verdict | {
+        "pair_score_threshold": refining.pair_score_threshold,
         "weighting": solve.weighting.value,
         "pair_sigma_factor": list(solve.pair_sigma_factor),
         "car_gain_sum_by_solve_on_calibration_frames": gains,

@@ -36,7 +36,9 @@ class PipelineOptions:
     # Scale depth by fx_caller / fx_train when the camera's focal length (after the letterbox)
     # differs from the training camera's: monocular depth is learned as apparent size.
     focal_correction: bool = False
-    pair_score_threshold: float = 0.0  # see DecodeConfig.pair_score_threshold
+    # see DecodeConfig.pair_score_threshold; None: the one the model's refinement default was
+    # measured with (ModelInfo.refine_pair_score_threshold)
+    pair_score_threshold: float | None = None
 
 
 @dataclass
@@ -113,14 +115,19 @@ class Detector:
 
     def decode_config(self, options: PipelineOptions) -> DecodeConfig:
         """How ``postprocess`` decodes under ``options``: theirs plus the model's measured
-        facts (training focal, sigma scales, depth confidence and reference, NMS, recommended threshold)."""
+        facts (training focal, sigma scales, depth confidence and reference, NMS, recommended
+        threshold, the pairs' score threshold)."""
         info = self.model.info
         return DecodeConfig(
             score_threshold=self.score_threshold(options),
             max_detections=options.max_detections,
             focal_correction=options.focal_correction,
             training_focal=info.training_focal,
-            pair_score_threshold=options.pair_score_threshold,
+            pair_score_threshold=(
+                info.refine_pair_score_threshold
+                if options.pair_score_threshold is None
+                else options.pair_score_threshold
+            ),
             sigma_scale=info.sigma_scale,
             depth_confidence=info.depth_confidence,
             depth_reference=info.depth_reference,

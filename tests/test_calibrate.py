@@ -4,6 +4,7 @@ the decoder applying what the model's metadata says."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -96,6 +97,25 @@ def _report(ap: float) -> dict:
     return {"Car": {"loose": metric, "strict": metric}}
 
 
+def _model_with(tmp_path, key: str, entry: dict):
+    """The default model with its ``monopair.<key>`` metadata replaced by ``entry``."""
+    from models.runtime import METADATA_PREFIX
+    from monopair.calibrate import write_metadata
+
+    out = tmp_path / "m.onnx"
+    write_metadata(DEFAULT_MODEL, out, {f"{METADATA_PREFIX}{key}": json.dumps(entry)})
+    return out
+
+
+def _noise_frame():
+    """A random 1242x375 image and a KITTI camera: noise gives many low peaks."""
+    image = np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8)
+    camera = Calibration(
+        np.array([[721.5, 0.0, 609.6, 44.9], [0.0, 721.5, 172.9, 0.2], [0.0, 0.0, 1.0, 0.003]])
+    )
+    return image, camera
+
+
 def test_refinement_default_follows_the_measured_gain():
     better = refinement_verdict({"off": _report(10.0), "on": _report(11.0)}, 100)
     assert better["default"] is True and better["car_gain_sum"] == pytest.approx(8.0)
@@ -106,16 +126,12 @@ def test_refinement_default_follows_the_measured_gain():
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
 def test_the_refinement_solves_as_the_model_records(tmp_path):
     pytest.importorskip("onnx")  # the train extra rewrites metadata
-    from models.runtime import METADATA_PREFIX, ModelError
-    from monopair.calibrate import write_metadata
+    from models.runtime import ModelError
     from monopair.pipeline import Detector
     from solver import Weighting
 
     def model_with(refinement: dict):
-        out = tmp_path / "m.onnx"
-        entry = {f"{METADATA_PREFIX}refinement": json.dumps(refinement)}
-        write_metadata(DEFAULT_MODEL, out, entry)
-        return out
+        return _model_with(tmp_path, "refinement", refinement)
 
     measured = model_with(
         {"default": False, "weighting": "inverse_variance", "pair_sigma_factor": 2.0}
@@ -136,21 +152,48 @@ def test_the_refinement_solves_as_the_model_records(tmp_path):
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_only_detections_at_the_recorded_pair_threshold_join_pairs(tmp_path):
+    """The refinement pairs the detections its default was measured with (``monopair
+    calibrate``: those at the recommended threshold), whatever threshold a request reports."""
+    pytest.importorskip("onnx")
+    from models.runtime import ModelError, describe
+    from monopair.pipeline import Detector, PipelineOptions
+
+    image, camera = _noise_frame()
+    detector = Detector(_model_with(tmp_path, "refinement", {"pair_score_threshold": 0.3}))
+    assert detector.model.info.refine_pair_score_threshold == 0.3
+    assert describe(detector.model.info)["pair_score_threshold"] == 0.3
+    outputs, affine = detector.infer(image)
+    everything = PipelineOptions(score_threshold=0.0, refine=False, max_detections=64)
+    unpaired = replace(everything, pair_score_threshold=0.0)  # a request can still pair all
+    result = detector.postprocess(outputs, affine, (1242, 375), camera, unpaired)
+    dets, pairs = result.detections, result.pairs
+    threshold = float(np.sort(dets.score)[::-1][20])  # between many detections
+    assert np.any(dets.score[np.concatenate([pairs.i, pairs.j])] < threshold)
+    for pair_threshold, recorded in ((threshold, 0.0), (None, threshold)):  # asked, recorded
+        detector.model.info.refinement["pair_score_threshold"] = recorded
+        options = replace(everything, pair_score_threshold=pair_threshold)
+        pairs = detector.postprocess(outputs, affine, (1242, 375), camera, options).pairs
+        assert len(pairs) > 0
+        assert np.all(dets.score[pairs.i] >= threshold) and np.all(dets.score[pairs.j] >= threshold)
+    # files calibrated before the rule were measured pairing every detection
+    older = Detector(_model_with(tmp_path, "refinement", {})).model.info
+    assert older.refine_pair_score_threshold == 0.0
+    for bad in (-0.1, 1.5, "0.2", True, float("nan")):
+        with pytest.raises(ModelError, match="bad calibration metadata.*pair_score_threshold"):
+            Detector(_model_with(tmp_path, "refinement", {"pair_score_threshold": bad}))
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
 def test_the_score_uses_the_depth_confidence_the_model_records(tmp_path):
     pytest.importorskip("onnx")
-    from models.runtime import METADATA_PREFIX, ModelError, describe
-    from monopair.calibrate import write_metadata
+    from models.runtime import ModelError, describe
     from monopair.pipeline import Detector, PipelineOptions
 
     def model_with(scoring: dict):
-        out = tmp_path / "m.onnx"
-        write_metadata(DEFAULT_MODEL, out, {f"{METADATA_PREFIX}scoring": json.dumps(scoring)})
-        return out
+        return _model_with(tmp_path, "scoring", scoring)
 
-    image = np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8)
-    camera = Calibration(
-        np.array([[721.5, 0.0, 609.6, 44.9], [0.0, 721.5, 172.9, 0.2], [0.0, 0.0, 1.0, 0.003]])
-    )
+    image, camera = _noise_frame()
     detector = Detector(model_with({"depth_confidence": 0.0}))
     # every peak kept, so both rankings see the same detections
     options = PipelineOptions(score_threshold=0.0, refine=False, max_detections=64)
@@ -261,6 +304,8 @@ def test_calibrate_chooses_the_score_depth_confidence_and_records_it(tmp_path):
     assert (info.depth_confidence, info.depth_reference) == best and info.scoring == scoring
     assert info.nms_iou == best_nms
     assert info.score_threshold == scoring["score_threshold"]
+    # the refinement was measured, and is run, pairing the detections at that threshold
+    assert info.refine_pair_score_threshold == scoring["score_threshold"]
 
 
 def test_recommended_threshold_keeps_the_cars_the_heatmap_found(monkeypatch):
@@ -322,7 +367,8 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     shipped = Detector(DEFAULT_MODEL).model.info
     ds = KittiDataset(root)
     frames = Frames(Detector(DEFAULT_MODEL), ds, ds.frames("val"), "infer")
-    options = PipelineOptions(score_threshold=0.1)
+    # pairs among the detections at the recommended threshold, as calibrate measures
+    options = PipelineOptions(score_threshold=0.1, pair_score_threshold=shipped.score_threshold)
     reports = {r: evaluate_val(frames, options, refine=r == "on") for r in ("off", "on")}
     measured = refinement_verdict(reports, len(frames.frames))
     fp32_verdict = {k: v for k, v in shipped.refinement.items() if k != "calibrated_file_verdict"}
@@ -332,6 +378,7 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     args = ["calibrate", str(model), "--data", str(root), "--refinement-only"]
     assert main([*args, "--json", str(tmp_path / "r.json")]) == 0
     info = Detector(model).model.info
+    assert info.refine_pair_score_threshold == shipped.score_threshold
     assert info.refine_default == measured["default"]
     assert info.refinement["delta"] == measured["delta"]
     assert info.refinement["calibrated_file_verdict"] == {
