@@ -538,7 +538,9 @@ def main(args: argparse.Namespace) -> int:
     model = Path(args.model)
     detector = Detector(model)
     ds = KittiDataset(Path(args.data))
-    options = PipelineOptions(score_threshold=args.score_threshold)
+    # sigma scales and score: pairs of every detection, whatever the file records; the solves
+    # and the verdict pair as the model will (``paired_above``)
+    options = PipelineOptions(score_threshold=args.score_threshold, pair_score_threshold=0.0)
     rng = np.random.default_rng(0)
     train_ids = ds.frames(args.train_split)
     train_ids = sorted(rng.choice(train_ids, min(args.train_frames, len(train_ids)), replace=False))
