@@ -11,6 +11,22 @@ int8=models/weights/monopair_lite_int8.onnx
 py=.venv/bin/python
 real_args=()
 if [ -n "$real" ]; then real_args=(--real "$real"); fi
+# int8 is calibrated on the first 200 train frames of $data (never val): fail now, not after
+# the 20-minute calibration, when a val-only rendering lacks them
+$py - "$data" <<'EOF_CHECK'
+import sys
+from pathlib import Path
+
+from bench.quantize import split_images
+
+missing = [p for p in split_images(Path(sys.argv[1]), "train", 200) if not p.exists()]
+if missing:
+    raise SystemExit(
+        f"{len(missing)} of the 200 int8 calibration frames are missing ({missing[0]}): "
+        f"monopair synth {sys.argv[1]} --layouts ../shared/kitti --style textured --seed 0 "
+        "--split train --limit 200"
+    )
+EOF_CHECK
 # The flip test (the image and its mirror in one batch, mirror-invariant maps averaged) is in
 # the graph, so everything below is measured on what the service runs
 .venv/bin/monopair export "$ckpt" "$fp32" --flip-test
