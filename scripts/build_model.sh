@@ -9,22 +9,24 @@ ckpt=$1 data=$2 real=${3:-}
 fp32=models/weights/monopair_lite.onnx
 int8=models/weights/monopair_lite_int8.onnx
 py=.venv/bin/python
+int8_frames=200  # train frames the int8 activations are calibrated on
 real_args=()
 if [ -n "$real" ]; then real_args=(--real "$real"); fi
-# int8 is calibrated on the first 200 train frames of $data (never val): fail now, not after
-# the 20-minute calibration, when a val-only rendering lacks them
-$py - "$data" <<'EOF_CHECK'
+# int8 is calibrated on the first $int8_frames train frames of $data (never val): fail now,
+# not after the 20-minute calibration, when a val-only rendering lacks them
+$py - "$data" "$int8_frames" <<'EOF_CHECK'
 import sys
 from pathlib import Path
 
 from bench.quantize import split_images
 
-missing = [p for p in split_images(Path(sys.argv[1]), "train", 200) if not p.exists()]
+root, count = Path(sys.argv[1]), int(sys.argv[2])
+missing = [p for p in split_images(root, "train", count) if not p.exists()]
 if missing:
     raise SystemExit(
-        f"{len(missing)} of the 200 int8 calibration frames are missing ({missing[0]}): "
-        f"monopair synth {sys.argv[1]} --layouts ../shared/kitti --style textured --seed 0 "
-        "--split train --limit 200"
+        f"{len(missing)} of the {count} int8 calibration frames are missing ({missing[0]}): "
+        f"monopair synth {root} --layouts ../shared/kitti --style textured --seed 0 "
+        f"--split train --limit {count}"
     )
 EOF_CHECK
 # The flip test (the image and its mirror in one batch, mirror-invariant maps averaged) is in
@@ -40,7 +42,7 @@ EOF_CHECK
 # int8 everywhere but the stem and blocks 0-4 (strides 2-8): blocks 0-2 (the frozen ImageNet
 # layers) cost most of int8's depth error (docs/performance.md, "The current model's int8");
 # with only those fp32, stage 7 lost 1.04 3D@0.5 (refinement off), with 0-4 fp32 none
-$py -m bench.quantize --model "$fp32" --data "$data" --frames 200 --out-int8 "$int8" \
+$py -m bench.quantize --model "$fp32" --data "$data" --frames "$int8_frames" --out-int8 "$int8" \
     --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-4]/'
 # The served file's refinement default from its own outputs on the held-out half (the rest of
 # the calibration stays the fp32 file's): stage 18's fp32 file lost 0.22 there, its int8 file
