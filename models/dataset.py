@@ -64,6 +64,14 @@ class Augment:
     # probability of blending a crop of an unlabelled real frame over the image, and real
     # detail into the labelled boxes (needs TrainConfig.real_frames); a style adaptation
     real_blend: float = 0.0
+    # probability of giving the image a real frame's low-frequency amplitude spectrum
+    # (``fourier_style``; needs TrainConfig.real_frames), and the window's half-size as a
+    # fraction of the shorter side, drawn uniformly from this range
+    fourier_style: float = 0.0
+    fourier_band: tuple[float, float] = (0.01, 0.05)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "fourier_band", tuple(self.fourier_band))  # a JSON list
 
 
 def read_letterboxed(path: Path, size: tuple[int, int]) -> tuple[NDArray[np.uint8], NDArray]:
@@ -169,6 +177,28 @@ def real_blend(
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
+def fourier_style(
+    image: NDArray[np.uint8],
+    real: NDArray[np.uint8],
+    rng: np.random.Generator,
+    band: tuple[float, float] = (0.01, 0.05),
+) -> NDArray[np.uint8]:
+    """Fourier domain adaptation (Yang and Soatto, CVPR 2020): the image's amplitude spectrum
+    within b frequencies of DC (b = ``band`` x the shorter side, per channel) replaced by a
+    random real frame's, its phase kept. Global colour, light and haze become a real frame's;
+    edges and geometry stay the rendering's."""
+    H, W = image.shape[:2]
+    b = max(1, int(rng.uniform(*band) * min(H, W)))
+    target = real[int(rng.integers(len(real)))]
+    spectrum = np.fft.rfft2(image.astype(np.float32), axes=(0, 1))  # columns 0 .. W // 2
+    amplitude, phase = np.abs(spectrum), np.angle(spectrum)
+    # low frequencies: rows 0..b and H-b..H-1 (negative ones), columns 0..b of the half spectrum
+    window = np.ix_(np.r_[0 : b + 1, H - b : H], np.arange(b + 1))
+    amplitude[window] = np.abs(np.fft.rfft2(target.astype(np.float32), axes=(0, 1)))[window]
+    styled = np.fft.irfft2(amplitude * np.exp(1j * phase), s=(H, W), axes=(0, 1))
+    return np.clip(np.rint(styled), 0, 255).astype(np.uint8)
+
+
 def make_sample(
     frame: Frame,
     layout: Layout,
@@ -184,6 +214,8 @@ def make_sample(
     if augment is not None:
         if real is not None and len(real) and rng.random() < augment.real_blend:
             image = real_blend(image, objects.bbox, real, rng)
+        if real is not None and len(real) and rng.random() < augment.fourier_style:
+            image = fourier_style(image, real, rng, augment.fourier_band)
         if rng.random() < augment.photometric:
             image = photometric_jitter(image, rng)
         if rng.random() < augment.flip:

@@ -113,6 +113,13 @@ class Detector:
             return self.model.info.score_threshold
         return options.score_threshold
 
+    def pair_score_threshold(self, options: PipelineOptions) -> float:
+        """The score a detection needs to join pairs under ``options`` (None: the one the
+        model's refinement default was measured with)."""
+        if options.pair_score_threshold is None:
+            return self.model.info.refine_pair_score_threshold
+        return options.pair_score_threshold
+
     def decode_config(self, options: PipelineOptions) -> DecodeConfig:
         """How ``postprocess`` decodes under ``options``: theirs plus the model's measured
         facts (training focal, sigma scales, depth confidence and reference, NMS, recommended
@@ -123,11 +130,7 @@ class Detector:
             max_detections=options.max_detections,
             focal_correction=options.focal_correction,
             training_focal=info.training_focal,
-            pair_score_threshold=(
-                info.refine_pair_score_threshold
-                if options.pair_score_threshold is None
-                else options.pair_score_threshold
-            ),
+            pair_score_threshold=self.pair_score_threshold(options),
             sigma_scale=info.sigma_scale,
             depth_confidence=info.depth_confidence,
             depth_reference=info.depth_reference,

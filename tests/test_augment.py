@@ -1,0 +1,74 @@
+"""Training-time appearance augmentation changes the image only, as it says."""
+
+import numpy as np
+
+from models import geometry
+from models.dataset import Augment, Frame, fourier_style, make_sample
+from models.layout import Layout
+from models.types import Objects3D
+
+LAYOUT = Layout()
+H, W = LAYOUT.input_height, LAYOUT.input_width
+
+
+def _image(rng: np.random.Generator) -> np.ndarray:
+    """Mid-grey noise with a bright block: nothing clips after a mild restyle."""
+    image = rng.normal(110.0, 12.0, (H, W, 3))
+    image[60:120, 200:330] += 40.0
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def _amplitude(image: np.ndarray) -> np.ndarray:
+    return np.abs(np.fft.rfft2(image.astype(np.float64), axes=(0, 1)))
+
+
+def test_fourier_style_takes_the_real_frames_low_frequencies_and_keeps_the_rest():
+    rng = np.random.default_rng(0)
+    image = _image(rng)
+    real = np.zeros((1, H, W, 3), np.uint8)
+    real[0] = np.linspace(60, 160, W)[None, :, None]  # a left-to-right light gradient
+    styled = fourier_style(image, real, np.random.default_rng(1), band=(0.02, 0.02))
+    b = int(0.02 * H)
+    a_styled, a_image, a_real = _amplitude(styled), _amplitude(image), _amplitude(real[0])
+    low = np.ix_(np.r_[0 : b + 1, H - b : H], np.arange(b + 1))
+    assert np.allclose(a_styled[low], a_real[low], rtol=0.02, atol=0.02 * a_real[0, 0])
+    high = np.ones(a_image.shape, bool)
+    high[low] = False
+    change = np.linalg.norm(a_styled[high] - a_image[high]) / np.linalg.norm(a_image[high])
+    assert change < 0.02  # uint8 rounding only
+    # the mean colour is the real frame's, the block's edges stay where they were
+    assert np.allclose(styled.mean(axis=(0, 1)), real[0].mean(axis=(0, 1)), atol=1.0)
+    edge = np.abs(np.diff(styled.astype(float).mean(axis=2), axis=1)).mean(axis=0)
+    assert {199, 329} <= set(np.argsort(edge)[-6:])
+
+
+def test_fourier_style_with_the_image_itself_is_the_identity():
+    image = _image(np.random.default_rng(2))
+    styled = fourier_style(image, image[None], np.random.default_rng(3))
+    assert np.abs(styled.astype(int) - image).max() <= 1
+
+
+def test_fourier_style_changes_no_target():
+    rng = np.random.default_rng(4)
+    P = np.array([[362.0, 0.0, 309.3, 23.4], [0.0, 362.0, 96.4, -0.18], [0.0, 0.0, 1.0, 0.005]])
+    dims, loc, ry = np.array([[1.5, 1.6, 3.9]]), np.array([[-2.0, 1.7, 14.0]]), np.array([0.4])
+    bbox, _ = geometry.projected_box_2d(P, geometry.box_corners(dims, loc, ry), (W, H))
+    centre = geometry.bottom_to_center(loc, dims[:, 0])
+    objects = Objects3D(
+        cls=np.array([0]), score=np.ones(1), bbox=bbox, dims=dims, location=loc, rotation_y=ry,
+        alpha=geometry.rotation_y_to_alpha(ry, centre[:, 0], centre[:, 2]),
+    )  # fmt: skip
+    frame = Frame(image=_image(rng), objects=objects, dontcare=np.zeros((0, 4)), P=P)
+    real = np.full((2, H, W, 3), 90, np.uint8)
+    only_style = Augment(flip=0.0, scale_shift=0.0, fourier_style=1.0)
+    plain = make_sample(frame, LAYOUT, np.random.default_rng(5), None)
+    styled = make_sample(frame, LAYOUT, np.random.default_rng(5), only_style, real)
+    assert set(plain) == set(styled)
+    for name in plain:
+        if name != "image":
+            assert np.array_equal(plain[name], styled[name]), name
+    assert not np.array_equal(plain["image"], styled["image"])
+
+
+def test_fourier_band_from_a_json_list_is_a_tuple():
+    assert Augment(fourier_band=[0.01, 0.03]).fourier_band == (0.01, 0.03)  # type: ignore[arg-type]
