@@ -1,5 +1,7 @@
 """``monopair average OUT CKPT CKPT [CKPT ...]``: the uniform weight average of fine-tunes
-that share one starting point (a "model soup", Wortsman et al., ICML 2022).
+that share one starting point (a "model soup", Wortsman et al., ICML 2022), or of a fine-tune
+and the checkpoint it started from (WiSE-FT, Wortsman et al., CVPR 2022: robust to a shift of
+appearance).
 
 Fine-tunes of one checkpoint on different renderings stay in one basin of the loss, so their
 mean is a network too, usually better than each (measured in the model card). Checkpoints
@@ -16,36 +18,42 @@ import torch
 from .network import NetworkConfig
 
 
-def _check_ingredients(paths: list[Path], states: list[dict]) -> None:
-    first, name = states[0], paths[0]
-    start = first["data"].get("init_from")
-    if start is None:
-        raise ValueError(f"{name}: no init_from; average fine-tunes of one checkpoint")
-    for path, state in zip(paths[1:], states[1:], strict=True):
+def _check_ingredients(paths: list[Path], states: list[dict]) -> int:
+    """Refuse what does not average into a working network; the index of the first fine-tune
+    (whose data and training config the average records)."""
+    tuned = [n for n, state in enumerate(states) if state["data"].get("init_from") is not None]
+    if not tuned:
+        raise ValueError(f"{paths[0]}: no init_from; average fine-tunes of one checkpoint")
+    first, name = states[tuned[0]], paths[tuned[0]]
+    start = first["data"]["init_from"]
+    for path, state in zip(paths, states, strict=True):
         if state["layout_hash"] != first["layout_hash"]:
             raise ValueError(f"{path}: layout {state['layout_hash']} differs from {name}'s")
         if NetworkConfig.from_dict(state["network"]) != NetworkConfig.from_dict(first["network"]):
             raise ValueError(f"{path}: network {state['network']} differs from {name}'s")
-        if state["data"].get("init_from") != start:
+        own = state["data"].get("init_from")
+        is_start = own is None and path.resolve() == Path(start).resolve()
+        if own != start and not is_start:
             raise ValueError(
-                f"{path}: started from {state['data'].get('init_from')}, {name} from {start}: "
-                "only fine-tunes of one checkpoint average into a working network"
+                f"{path}: started from {own}, {name} from {start}: "
+                "only fine-tunes of one checkpoint (and that checkpoint) average into a "
+                "working network"
             )
         focal, theirs = first["data"]["training_focal"], state["data"]["training_focal"]
         if abs(theirs - focal) > 1e-6 * focal:
             raise ValueError(f"{path}: training focal {theirs} differs from {name}'s {focal}")
+    return tuned[0]
 
 
 def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
     """Write the mean of ``paths``' weights (floating tensors; integer buffers such as
-    BatchNorm's batch counter come from the first) as a checkpoint at ``out``; its ``data``
-    records the ingredients."""
+    BatchNorm's batch counter come from the first fine-tune) as a checkpoint at ``out``; its
+    ``data`` is the first fine-tune's and records the ingredients."""
     ingredients = [Path(p) for p in paths]
     if len(ingredients) < 2:
         raise ValueError(f"average needs two or more checkpoints, got {len(ingredients)}")
     states = [torch.load(p, map_location="cpu", weights_only=False) for p in ingredients]
-    _check_ingredients(ingredients, states)
-    first = states[0]
+    first = states[_check_ingredients(ingredients, states)]
     model = {
         name: torch.stack([s["model"][name] for s in states]).mean(dim=0)
         if value.is_floating_point()

@@ -195,6 +195,39 @@ def test_average_of_fine_tunes_is_their_mean_and_exports(smoke_run, tmp_path):
     assert not (tmp_path / "bad.pt").exists() and not (tmp_path / "one.pt").exists()
 
 
+def test_a_fine_tune_averages_with_the_checkpoint_it_started_from(smoke_run, tmp_path):
+    """WiSE-FT: a fine-tune and its own start average into their mean, recorded as the
+    fine-tune's data; a checkpoint that is neither a fine-tune nor that start is refused."""
+    import torch
+
+    from models.average import average_checkpoints
+
+    run, _ = smoke_run
+    base = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    start = tmp_path / "start.pt"
+    torch.save(base | {"data": {k: v for k, v in base["data"].items() if k != "init_from"}}, start)
+    tuned = {
+        name: value + 1.0 if value.is_floating_point() else value
+        for name, value in base["model"].items()
+    }
+    fine_tune = tmp_path / "fine_tune.pt"
+    torch.save(base | {"model": tuned, "data": base["data"] | {"init_from": str(start)}}, fine_tune)
+    out = average_checkpoints([start, fine_tune], tmp_path / "wise.pt")
+    wise = torch.load(out, map_location="cpu", weights_only=False)
+    for name, value in wise["model"].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, base["model"][name] + 0.5, msg=name)
+    assert wise["data"]["init_from"] == str(start)
+    assert [e["checkpoint"] for e in wise["data"]["averaged_from"]] == [str(start), str(fine_tune)]
+
+    stranger = tmp_path / "stranger.pt"
+    torch.save(torch.load(start, map_location="cpu", weights_only=False), stranger)
+    with pytest.raises(ValueError, match="only fine-tunes of one checkpoint"):
+        average_checkpoints([stranger, fine_tune], tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="no init_from"):
+        average_checkpoints([start, stranger], tmp_path / "bad.pt")
+
+
 def test_flip_tested_export_says_so_and_is_mirror_symmetric(smoke_run, tmp_path):
     from models.runtime import describe
     from monopair.cli import main
