@@ -68,7 +68,7 @@ class Augment:
     # (``fourier_style``; needs TrainConfig.real_frames), and the window's half-size as a
     # fraction of the shorter side, drawn uniformly from this range
     fourier_style: float = 0.0
-    fourier_band: tuple[float, float] = (0.01, 0.05)
+    fourier_band: tuple[float, float] = (0.005, 0.02)  # b = 1-3 at 192 rows (docs/data.md)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fourier_band", tuple(self.fourier_band))  # a JSON list
@@ -181,7 +181,7 @@ def fourier_style(
     image: NDArray[np.uint8],
     real: NDArray[np.uint8],
     rng: np.random.Generator,
-    band: tuple[float, float] = (0.01, 0.05),
+    band: tuple[float, float],
 ) -> NDArray[np.uint8]:
     """Fourier domain adaptation (Yang and Soatto, CVPR 2020): the image's amplitude spectrum
     within b frequencies of DC (b = ``band`` x the shorter side, per channel) replaced by a
@@ -212,10 +212,11 @@ def make_sample(
     W, H = layout.input_width, layout.input_height
     with_3d = frame.with_3d
     if augment is not None:
-        if real is not None and len(real) and rng.random() < augment.real_blend:
-            image = real_blend(image, objects.bbox, real, rng)
-        if real is not None and len(real) and rng.random() < augment.fourier_style:
-            image = fourier_style(image, real, rng, augment.fourier_band)
+        if real is not None and len(real):
+            if rng.random() < augment.real_blend:
+                image = real_blend(image, objects.bbox, real, rng)
+            if rng.random() < augment.fourier_style:
+                image = fourier_style(image, real, rng, augment.fourier_band)
         if rng.random() < augment.photometric:
             image = photometric_jitter(image, rng)
         if rng.random() < augment.flip:

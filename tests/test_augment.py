@@ -44,7 +44,7 @@ def test_fourier_style_takes_the_real_frames_low_frequencies_and_keeps_the_rest(
 
 def test_fourier_style_with_the_image_itself_is_the_identity():
     image = _image(np.random.default_rng(2))
-    styled = fourier_style(image, image[None], np.random.default_rng(3))
+    styled = fourier_style(image, image[None], np.random.default_rng(3), Augment().fourier_band)
     assert np.abs(styled.astype(int) - image).max() <= 1
 
 
