@@ -71,7 +71,8 @@ class Augment:
     fourier_band: tuple[float, float] = (0.005, 0.02)  # b = 1-3 at 192 rows (docs/data.md)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "fourier_band", tuple(self.fourier_band))  # a JSON list
+        for name in ("scale_range", "fourier_band"):  # JSON configs give lists
+            object.__setattr__(self, name, tuple(getattr(self, name)))
 
 
 def read_letterboxed(path: Path, size: tuple[int, int]) -> tuple[NDArray[np.uint8], NDArray]:

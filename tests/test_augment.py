@@ -70,5 +70,6 @@ def test_fourier_style_changes_no_target():
     assert not np.array_equal(plain["image"], styled["image"])
 
 
-def test_fourier_band_from_a_json_list_is_a_tuple():
-    assert Augment(fourier_band=[0.01, 0.03]).fourier_band == (0.01, 0.03)  # type: ignore[arg-type]
+def test_ranges_from_json_lists_are_tuples():
+    augment = Augment(fourier_band=[0.01, 0.03], scale_range=[0.8, 1.2])  # type: ignore[arg-type]
+    assert augment.fourier_band == (0.01, 0.03) and augment.scale_range == (0.8, 1.2)
