@@ -20,8 +20,18 @@ from .network import NetworkConfig
 
 def _check_ingredients(paths: list[Path], states: list[dict]) -> int:
     """Refuse what does not average into a working network; the index of the first fine-tune
-    (whose data and training config the average records)."""
-    tuned = [n for n, state in enumerate(states) if state["data"].get("init_from") is not None]
+    (whose data and training config the average records). An ingredient that another one
+    started from is that start (it may be a fine-tune or an average itself: WiSE-FT again)."""
+    starts = {
+        Path(s["data"]["init_from"]).resolve()
+        for s in states
+        if s["data"].get("init_from") is not None
+    }
+    tuned = [
+        n
+        for n, (path, state) in enumerate(zip(paths, states, strict=True))
+        if state["data"].get("init_from") is not None and path.resolve() not in starts
+    ]
     if not tuned:
         raise ValueError(f"{paths[0]}: no init_from; average fine-tunes of one checkpoint")
     first, name = states[tuned[0]], paths[tuned[0]]
@@ -32,8 +42,7 @@ def _check_ingredients(paths: list[Path], states: list[dict]) -> int:
         if NetworkConfig.from_dict(state["network"]) != NetworkConfig.from_dict(first["network"]):
             raise ValueError(f"{path}: network {state['network']} differs from {name}'s")
         own = state["data"].get("init_from")
-        is_start = own is None and path.resolve() == Path(start).resolve()
-        if own != start and not is_start:
+        if own != start and path.resolve() != Path(start).resolve():
             raise ValueError(
                 f"{path}: started from {own}, {name} from {start}: "
                 "only fine-tunes of one checkpoint (and that checkpoint) average into a "

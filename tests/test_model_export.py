@@ -228,6 +228,34 @@ def test_a_fine_tune_averages_with_the_checkpoint_it_started_from(smoke_run, tmp
         average_checkpoints([start, stranger], tmp_path / "bad.pt")
 
 
+def test_an_average_averages_again_with_its_own_fine_tune(smoke_run, tmp_path):
+    """Iterated WiSE-FT: the start may itself be a fine-tune (or an average); the average
+    records the new fine-tune's data, and a sibling of the start is still refused."""
+    import torch
+
+    from models.average import average_checkpoints
+
+    run, _ = smoke_run
+    base = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    root = tmp_path / "root.pt"
+    start = tmp_path / "start.pt"
+    torch.save(base | {"data": base["data"] | {"init_from": str(root)}}, start)
+    tuned = {k: v - 2.0 if v.is_floating_point() else v for k, v in base["model"].items()}
+    fine_tune = tmp_path / "fine_tune.pt"
+    torch.save(base | {"model": tuned, "data": base["data"] | {"init_from": str(start)}}, fine_tune)
+    out = average_checkpoints([start, fine_tune], tmp_path / "wise.pt")
+    wise = torch.load(out, map_location="cpu", weights_only=False)
+    for name, value in wise["model"].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, base["model"][name] - 1.0, msg=name)
+    assert wise["data"]["init_from"] == str(start)
+
+    sibling = tmp_path / "sibling.pt"
+    torch.save(base | {"data": base["data"] | {"init_from": str(root)}}, sibling)
+    with pytest.raises(ValueError, match="only fine-tunes of one checkpoint"):
+        average_checkpoints([sibling, fine_tune], tmp_path / "bad.pt")
+
+
 def test_flip_tested_export_says_so_and_is_mirror_symmetric(smoke_run, tmp_path):
     from models.runtime import describe
     from monopair.cli import main
