@@ -195,6 +195,26 @@ def test_average_of_fine_tunes_is_their_mean_and_exports(smoke_run, tmp_path):
     assert not (tmp_path / "bad.pt").exists() and not (tmp_path / "one.pt").exists()
 
 
+def _fine_tune_of(base: dict, start, shift: float, path):
+    """``base`` with every floating weight moved by ``shift``, saved as a fine-tune of ``start``."""
+    import torch
+
+    tuned = {k: v + shift if v.is_floating_point() else v for k, v in base["model"].items()}
+    torch.save(base | {"model": tuned, "data": base["data"] | {"init_from": str(start)}}, path)
+    return path
+
+
+def _shifted_average(path, base: dict, shift: float) -> dict:
+    """The checkpoint at ``path``, checked to be ``base`` with every floating weight + ``shift``."""
+    import torch
+
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    for name, value in state["model"].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, base["model"][name] + shift, msg=name)
+    return state
+
+
 def test_a_fine_tune_averages_with_the_checkpoint_it_started_from(smoke_run, tmp_path):
     """WiSE-FT: a fine-tune and its own start average into their mean, recorded as the
     fine-tune's data; a checkpoint that is neither a fine-tune nor that start is refused."""
@@ -206,17 +226,10 @@ def test_a_fine_tune_averages_with_the_checkpoint_it_started_from(smoke_run, tmp
     base = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
     start = tmp_path / "start.pt"
     torch.save(base | {"data": {k: v for k, v in base["data"].items() if k != "init_from"}}, start)
-    tuned = {
-        name: value + 1.0 if value.is_floating_point() else value
-        for name, value in base["model"].items()
-    }
-    fine_tune = tmp_path / "fine_tune.pt"
-    torch.save(base | {"model": tuned, "data": base["data"] | {"init_from": str(start)}}, fine_tune)
-    out = average_checkpoints([start, fine_tune], tmp_path / "wise.pt")
-    wise = torch.load(out, map_location="cpu", weights_only=False)
-    for name, value in wise["model"].items():
-        if value.is_floating_point():
-            torch.testing.assert_close(value, base["model"][name] + 0.5, msg=name)
+    fine_tune = _fine_tune_of(base, start, 1.0, tmp_path / "fine_tune.pt")
+    wise = _shifted_average(
+        average_checkpoints([start, fine_tune], tmp_path / "wise.pt"), base, 0.5
+    )
     assert wise["data"]["init_from"] == str(start)
     assert [e["checkpoint"] for e in wise["data"]["averaged_from"]] == [str(start), str(fine_tune)]
 
@@ -240,14 +253,10 @@ def test_an_average_averages_again_with_its_own_fine_tune(smoke_run, tmp_path):
     root = tmp_path / "root.pt"
     start = tmp_path / "start.pt"
     torch.save(base | {"data": base["data"] | {"init_from": str(root)}}, start)
-    tuned = {k: v - 2.0 if v.is_floating_point() else v for k, v in base["model"].items()}
-    fine_tune = tmp_path / "fine_tune.pt"
-    torch.save(base | {"model": tuned, "data": base["data"] | {"init_from": str(start)}}, fine_tune)
-    out = average_checkpoints([start, fine_tune], tmp_path / "wise.pt")
-    wise = torch.load(out, map_location="cpu", weights_only=False)
-    for name, value in wise["model"].items():
-        if value.is_floating_point():
-            torch.testing.assert_close(value, base["model"][name] - 1.0, msg=name)
+    fine_tune = _fine_tune_of(base, start, -2.0, tmp_path / "fine_tune.pt")
+    wise = _shifted_average(
+        average_checkpoints([start, fine_tune], tmp_path / "wise.pt"), base, -1.0
+    )
     assert wise["data"]["init_from"] == str(start)
 
     sibling = tmp_path / "sibling.pt"
