@@ -26,6 +26,7 @@ from kitti.dataset import KittiDataset
 from kitti.evaluate import evaluate_kitti
 from kitti.io import read_calib
 from models import geometry
+from models.dataset import image_files
 from models.runtime import DEFAULT_MODEL
 from models.types import Detections
 from monopair.calibrate import match
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.raw:
         camera = read_calib(args.raw / "calib.txt").camera
         rows = []
-        for path in sorted(p for p in args.raw.rglob("*") if p.suffix.lower() in (".png", ".jpg")):
+        for path in image_files(args.raw):
             result = detector.detect(decode_image(path.read_bytes()), camera, options)
             rows += height_rows(result.detections, None, classes, args.score)
         print(height_table(f"{args.raw} (unlabelled)", rows, args.camera_height))
@@ -131,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     for root, split, limit in [entry for entry in labelled if entry[0] is not None]:
         ds = KittiDataset(root)
         frames = ds.frames(split)[:limit]
+        gt = {frame: ds.label(frame) for frame in frames}
         items, rows = [], []
         for frame in frames:
             camera = ds.calib(frame).camera
@@ -138,9 +140,8 @@ def main(argv: list[str] | None = None) -> int:
                 decode_image(ds.image_path(frame).read_bytes()), camera, options
             )
             items.append((frame, result.detections, camera))
-            rows += height_rows(result.detections, ds.label(frame), classes, args.score)
+            rows += height_rows(result.detections, gt[frame], classes, args.score)
         print(height_table(f"{root} ({len(frames)} frames)", rows, args.camera_height))
-        gt = {frame: ds.label(frame) for frame in frames}
         print("  per-frame correction, Car AP40 moderate 2D@0.7 BEV@0.5 3D@0.5 BEV@0.7 3D@0.7:")
         for n0 in [None, *args.n0]:
             pred = {}
