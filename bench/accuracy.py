@@ -12,6 +12,8 @@ row) and on ("MonoPair"), then evaluates with the official-rules evaluator:
   the same model on the real frames beside the rendered ones: Car 2D AP40@0.7, BEV and 3D
   @0.5 (moderate), refinement off and on, and false positives per frame at the service's
   default score threshold. Real frames are only measured here, never trained or tuned on.
+  They get the model's depth scale (``monopair adapt-depth``), and are reported without it
+  too; rendered frames are measured at ``RENDERED_DEPTH_SCALE``.
 """
 
 from __future__ import annotations
@@ -31,7 +33,12 @@ from kitti.io import KittiObject
 from kitti.iou import box2d_overlap_matrix
 from kitti.stats import PairStats
 from monopair.images import decode_image
-from monopair.pipeline import Detector, PipelineOptions, to_kitti_objects
+from monopair.pipeline import (
+    RENDERED_DEPTH_SCALE,
+    Detector,
+    PipelineOptions,
+    to_kitti_objects,
+)
 
 PAIR_GROUPS = ((0, 1), (2, 4), (5, 8), (9, 10**6))
 # Labels a detection of a class may overlap without being a false positive (the devkit's
@@ -116,13 +123,24 @@ def bias_text(bias: dict) -> str:
     return f"box height x{bias['box_height']:.3f}, depth x{bias['depth']:.3f} ({bias['cars']} cars)"
 
 
-def real_report(root: Path, detector: Detector, threshold: float, default_threshold: float) -> dict:
-    """The model on labelled real frames: Car AP40 (2D@0.7, BEV/3D@0.5) and FP per frame."""
+def real_report(
+    root: Path,
+    detector: Detector,
+    threshold: float,
+    default_threshold: float,
+    depth_scale: float | None = None,
+) -> dict:
+    """The model on labelled real frames: Car AP40 (2D@0.7, BEV/3D@0.5) and FP per frame, at
+    ``depth_scale`` (None: the model's, measured for real photographs)."""
     ds = KittiDataset(root)
     frames = ds.frames(None)
-    off, on, _ = run_detector(ds, frames, detector, threshold)
+    off, on, _ = run_detector(ds, frames, detector, threshold, depth_scale)
     gt = {f: ds.label(f) for f in frames}
-    out: dict = {"frames": len(frames), "default_score_threshold": default_threshold}
+    out: dict = {
+        "frames": len(frames),
+        "default_score_threshold": default_threshold,
+        "depth_scale": detector.depth_scale(PipelineOptions(depth_scale=depth_scale)),
+    }
     for name, pred in (("off", off), ("on", on)):
         rep = evaluate_kitti(gt, pred, frames)["Car"]
         fps = [false_positives(gt[f], pred[f], default_threshold) for f in frames]
@@ -139,8 +157,8 @@ def real_report(root: Path, detector: Detector, threshold: float, default_thresh
     return out
 
 
-def real_table(rendered_off: dict, rendered_on: dict, real: dict) -> str:
-    """Rendered val beside the real frames, Car AP40 moderate."""
+def real_table(rendered_off: dict, rendered_on: dict, *reals: dict) -> str:
+    """Rendered val beside the real frames (one row pair per depth scale), Car AP40 moderate."""
     lines = [
         "| data | refinement | Car 2D@0.7 M | Car BEV@0.5 M | Car 3D@0.5 M | Car 3D@0.7 M "
         "| Car recall / FP per frame |",
@@ -153,17 +171,24 @@ def real_table(rendered_off: dict, rendered_on: dict, real: dict) -> str:
             f"{car['loose']['bev']['AP40'][1]:.2f} | {car['loose']['3d']['AP40'][1]:.2f} | "
             f"{car['strict']['3d']['AP40'][1]:.2f} | |"
         )
-    for name in ("off", "on"):
+    for real, name in ((real, name) for real in reals for name in ("off", "on")):
         r = real[name]
         lines.append(
-            f"| real ({real['frames']} frames) | {name} | {r['car_2d_ap40_0.7'][1]:.2f} | "
+            f"| real ({real['frames']} frames), depth x{real['depth_scale']:g} | {name} | "
+            f"{r['car_2d_ap40_0.7'][1]:.2f} | "
             f"{r['car_bev_ap40_0.5'][1]:.2f} | {r['car_3d_ap40_0.5'][1]:.2f} | | "
             f"{100 * r['car_recall']:.0f}% / {r['fp_per_frame']:.2f} |"
         )
     return "\n".join(lines)
 
 
-def run_detector(ds: KittiDataset, frames: list[str], detector: Detector, threshold: float):
+def run_detector(
+    ds: KittiDataset,
+    frames: list[str],
+    detector: Detector,
+    threshold: float,
+    depth_scale: float | None = RENDERED_DEPTH_SCALE,
+):
     """Predictions without and with refinement, plus per-stage times (ms)."""
     off: dict[str, list[KittiObject]] = {}
     on: dict[str, list[KittiObject]] = {}
@@ -173,7 +198,7 @@ def run_detector(ds: KittiDataset, frames: list[str], detector: Detector, thresh
         "refined_objects": [],
         "detections": [],
     }
-    options = PipelineOptions(score_threshold=threshold, refine=False)
+    options = PipelineOptions(score_threshold=threshold, refine=False, depth_scale=depth_scale)
     for frame in tqdm(frames, desc="detect", unit="frame"):
         image = decode_image(ds.image_path(frame).read_bytes())
         camera = ds.calib(frame).camera
@@ -307,8 +332,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.real:
         default = detector.score_threshold(PipelineOptions())
         real = real_report(Path(args.real), detector, args.score_threshold, default)
+        reals = [real]
+        if real["depth_scale"] != 1.0:  # the same frames without the model's depth scale
+            real["unadapted"] = real_report(
+                Path(args.real), detector, args.score_threshold, default, depth_scale=1.0
+            )
+            reals.append(real["unadapted"])
         print(f"\n## Rendered {args.split} beside real photographs (Car AP40 moderate)\n")
-        print(real_table(report_off, report_on, real))
+        print(real_table(report_off, report_on, *reals))
         print(
             f"\n### Real frames by score threshold (refinement off; the default is {default:g})\n"
         )

@@ -9,9 +9,11 @@ places tells its depth bias without a label: y scales with the depth along each 
 the median predicted y of the cars at or above ``--score`` by range on unlabelled frames
 (``--raw``: a drive folder with ``calib.txt`` and images), and on labelled ones the matched
 labels' y and depth ratio beside it. Then the per-frame correction: each frame's detections
-moved along their rays by s = 1 + w (median(h / y) - 1), w = n / (n + n0), over its n cars at
-or above 0.3 (s clipped to 0.8-1.25), Car AP40 of the labelled sets by n0 (refinement off).
-Measured once and not adopted (model card, "Adaptation to real appearance").
+moved along their rays by s = 1 + w (median(r) - 1), w = n / (n + n0), over the depth factors
+r that put its n cars at or above 0.3 on a flat road (``ground_ratios``; s clipped to
+0.8-1.25), Car AP40 of the labelled sets by n0 (refinement off).
+Measured once and not adopted (model card, "Adaptation to real appearance"); one scale for
+all real photographs is ``monopair adapt-depth``.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from models.dataset import image_files
 from models.runtime import DEFAULT_MODEL
 from models.types import Detections
 from monopair.calibrate import match
+from monopair.depth_scale import GroundPrior, ground_ratios
 from monopair.images import decode_image
 from monopair.pipeline import Detector, PipelineOptions, to_kitti_objects
 
@@ -50,14 +53,14 @@ def along_rays(detections: Detections, P: np.ndarray, scale: float) -> Detection
 
 
 def frame_scale(detections: Detections, height: float, n0: float, score: float = 0.3) -> float:
-    """s = 1 + w (median(height / y) - 1), w = n / (n + n0), over the frame's n cars >= score."""
-    y, z = detections.location[:, 1], detections.location[:, 2]
-    cars = (detections.cls == 0) & (detections.score >= score) & (y > 0.8) & (z > 4.0)
-    n = int(cars.sum())
-    if n == 0:
+    """s = 1 + w (median(r) - 1), w = n / (n + n0), over the depth factors r of the frame's n
+    cars >= score beyond 4 m (``monopair.depth_scale.ground_ratios``, a flat road at
+    ``height``)."""
+    ratios = ground_ratios(detections, GroundPrior(height), score, depth_range=(4.0, np.inf))
+    if ratios.size == 0:
         return 1.0
-    seen = float(np.median(height / y[cars]))
-    return float(np.clip(1.0 + n / (n + n0) * (seen - 1.0), 0.8, 1.25))
+    seen = float(np.median(ratios))
+    return float(np.clip(1.0 + ratios.size / (ratios.size + n0) * (seen - 1.0), 0.8, 1.25))
 
 
 def height_rows(
@@ -119,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n0", type=float, nargs="*", default=[0.0, 2.0, 5.0])
     args = parser.parse_args(argv)
     detector = Detector(args.model)
-    options = PipelineOptions(score_threshold=0.1, refine=False)
+    options = PipelineOptions(score_threshold=0.1, refine=False, depth_scale=1.0)  # as read
     classes = detector.classes
     if args.raw:
         camera = read_calib(args.raw / "calib.txt").camera

@@ -57,6 +57,7 @@ class ModelInfo:
     sigma_scale: SigmaScale = SigmaScale()  # 1 where the model was never calibrated
     refinement: dict = field(default_factory=dict)  # what ``monopair calibrate`` measured
     scoring: dict = field(default_factory=dict)  # the measured depth confidence of the score
+    depth_adaptation: dict = field(default_factory=dict)  # what ``monopair adapt-depth`` measured
 
     @property
     def variant(self) -> str:
@@ -118,21 +119,42 @@ class ModelInfo:
         return None if value is None else float(value)
 
     @property
+    def depth_scale(self) -> float:
+        """``DecodeConfig.depth_scale`` for real photographs as ``monopair adapt-depth``
+        measured it from the camera height on unlabelled frames (1 when unmeasured)."""
+        return float(self.depth_adaptation.get("scale", 1.0))
+
+    @property
     def score_threshold(self) -> float:
         """The score threshold ``monopair calibrate`` recommends for this model's scores
         (``DEFAULT_SCORE_THRESHOLD`` when unmeasured)."""
         return float(self.scoring.get("score_threshold", DEFAULT_SCORE_THRESHOLD))
 
 
-def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, dict]:
-    """The sigma scales, the refinement verdict and the scoring ``monopair calibrate`` stored
-    (defaults when absent); raises ValueError / KeyError / TypeError on malformed entries."""
+# the depth scales a model may carry (``ModelInfo.depth_scale``); the request option's bounds
+DEPTH_SCALE_RANGE = (0.5, 2.0)
+
+
+def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, dict, dict]:
+    """The sigma scales, the refinement verdict and the scoring ``monopair calibrate`` stored,
+    and the depth adaptation of ``monopair adapt-depth`` (defaults when absent); raises
+    ValueError / KeyError / TypeError on malformed entries."""
     text = meta.get("sigma_scale")
     scale = SigmaScale.from_json(text) if text else SigmaScale()
-    refinement, scoring = (json.loads(meta.get(k, "{}") or "{}") for k in ("refinement", "scoring"))
-    for key, value in (("refinement", refinement), ("scoring", scoring)):
+    keys = ("refinement", "scoring", "depth_scale")
+    refinement, scoring, adaptation = (json.loads(meta.get(k, "{}") or "{}") for k in keys)
+    for key, value in zip(keys, (refinement, scoring, adaptation), strict=True):
         if not isinstance(value, dict):
             raise TypeError(f"{key} must be a JSON object, got {type(value).__name__}")
+    low, high = DEPTH_SCALE_RANGE
+    depth_scale = adaptation.get("scale", 1.0)
+    if not (
+        isinstance(depth_scale, int | float) and not isinstance(depth_scale, bool)
+        and math.isfinite(depth_scale) and low <= depth_scale <= high
+    ):  # fmt: skip
+        raise ValueError(
+            f"depth_scale.scale must be a number in [{low}, {high}], got {depth_scale!r}"
+        )
     bounded = (
         ("scoring", scoring, "depth_confidence", float("inf")),
         ("scoring", scoring, "score_threshold", 1.0),
@@ -158,7 +180,7 @@ def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, d
         isinstance(nms, int | float) and not isinstance(nms, bool) and 0 < nms <= 1
     ):
         raise ValueError(f"scoring.nms_iou must be null or a number in (0, 1], got {nms!r}")
-    return scale, refinement, scoring
+    return scale, refinement, scoring, adaptation
 
 
 def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
@@ -210,7 +232,7 @@ class OnnxModel:
         except LayoutMismatch as exc:
             raise ModelError(f"{path}: {exc}") from exc
         try:
-            sigma_scale, refinement, scoring = calibration_from_metadata(meta)
+            sigma_scale, refinement, scoring, adaptation = calibration_from_metadata(meta)
         except (ValueError, KeyError, TypeError) as exc:
             raise ModelError(f"{path}: bad calibration metadata: {exc}") from exc
         if meta.get("layout_hash") != layout.hash:
@@ -227,8 +249,9 @@ class OnnxModel:
         self.input_name = self.session.get_inputs()[0].name
         self.layout = layout
         self.info = ModelInfo(
-            str(path), layout, meta, _sha256(path), self.outputs, sigma_scale, refinement, scoring
-        )
+            str(path), layout, meta, _sha256(path), self.outputs, sigma_scale, refinement,
+            scoring, adaptation,
+        )  # fmt: skip
 
     def run(self, batch: NDArray[np.uint8]) -> dict[str, NDArray]:
         """Run a (1, 3, H, W) uint8 RGB batch; outputs by name."""
@@ -270,6 +293,8 @@ def describe(info: ModelInfo) -> dict:
         "depth_reference": info.depth_reference,
         "nms_iou": info.nms_iou,
         "score_threshold": info.score_threshold,
+        "depth_scale": info.depth_scale,
+        "depth_adaptation": info.depth_adaptation,
         "version": info.metadata.get("version", ""),
         "network": json.loads(info.metadata.get("network", "{}") or "{}"),
         "training_data": json.loads(info.metadata.get("training_data", "{}") or "{}"),

@@ -74,7 +74,13 @@ from models.types import Calibration, Detections, PairConstraints, sigma_per_axi
 from solver import Weighting
 
 from .images import decode_image
-from .pipeline import DetectionResult, Detector, PipelineOptions, to_kitti_objects
+from .pipeline import (
+    RENDERED_DEPTH_SCALE,
+    DetectionResult,
+    Detector,
+    PipelineOptions,
+    to_kitti_objects,
+)
 
 ONE_SIGMA = 0.6827
 SHARES = ("1sigma", "2sigma", "3sigma")  # the coverage keys
@@ -502,7 +508,8 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
         )
     ds = KittiDataset(Path(args.data))
     options = paired_above(
-        PipelineOptions(score_threshold=args.score_threshold), detector.model.info.score_threshold
+        PipelineOptions(score_threshold=args.score_threshold, depth_scale=RENDERED_DEPTH_SCALE),
+        detector.model.info.score_threshold,
     )
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
@@ -540,7 +547,11 @@ def main(args: argparse.Namespace) -> int:
     ds = KittiDataset(Path(args.data))
     # sigma scales and score: pairs of every detection, whatever the file records; the solves
     # and the verdict pair as the model will (``paired_above``)
-    options = PipelineOptions(score_threshold=args.score_threshold, pair_score_threshold=0.0)
+    options = PipelineOptions(
+        score_threshold=args.score_threshold,
+        pair_score_threshold=0.0,
+        depth_scale=RENDERED_DEPTH_SCALE,
+    )
     rng = np.random.default_rng(0)
     train_ids = ds.frames(args.train_split)
     train_ids = sorted(rng.choice(train_ids, min(args.train_frames, len(train_ids)), replace=False))

@@ -144,6 +144,10 @@ def _detect(sub: argparse._SubParsersAction) -> None:
         "--focal-correction", action="store_true", help="scale depth by fx / training fx"
     )
     p.add_argument(
+        "--depth-scale", type=float, default=None,
+        help="depth x this (default: the model's, for real photographs; 1 for renderings)",
+    )  # fmt: skip
+    p.add_argument(
         "--render", default=None, help="also write drawings (3D boxes + bird's-eye view) here"
     )
     p.set_defaults(handler=_lazy("monopair.commands:detect"))
@@ -182,6 +186,33 @@ def _pseudo_label(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ignore", type=float, default=0.1, help="DontCare from here up to --keep")
     p.add_argument("--nms-iou", type=float, default=0.5, help="class-wise 2D NMS IoU")
     p.set_defaults(handler=_lazy("monopair.pseudo_label:main"))
+
+
+def _adapt_depth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "adapt-depth",
+        help="measure the depth scale of real photographs from the camera height on unlabelled "
+        "frames and write it into the model's metadata",
+    )
+    p.add_argument("model", help="ONNX model (rewritten unless --out)")
+    p.add_argument("--frames", required=True, help="folder of unlabelled real frames")
+    p.add_argument("--calib", required=True, help="KITTI calib file of the frames")
+    p.add_argument(
+        "--camera-height", type=float, default=None,
+        help="y (m, down) of car bottoms under the camera at z = 0 (default: KITTI's, 1.639, "
+        "fitted on its train labels)",
+    )  # fmt: skip
+    p.add_argument(
+        "--ground-slope", type=float, default=None,
+        help="dy/dz of the road ahead (default: KITTI's, 0.0029)",
+    )  # fmt: skip
+    p.add_argument("--min-score", type=float, default=0.3, help="cars whose bottoms are read")
+    p.add_argument("--rendered", default=None, help="KITTI-layout root of renderings: check 1")
+    p.add_argument("--rendered-split", default="val")
+    p.add_argument("--rendered-limit", type=int, default=400)
+    p.add_argument("--out", default=None, help="write the adapted model here instead")
+    p.add_argument("--json", default=None, help="also write the report here")
+    p.set_defaults(handler=_lazy("monopair.depth_scale:main"))
 
 
 def _calibrate(sub: argparse._SubParsersAction) -> None:
@@ -310,6 +341,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _recover,
     _adapt_bn,
     _pseudo_label,
+    _adapt_depth,
     _calibrate,
     _eval,
     _detect,

@@ -68,6 +68,7 @@ def detect(args: argparse.Namespace) -> int:
         score_threshold=args.score_threshold,
         refine=False if args.no_refine else (True if args.refine else None),
         focal_correction=args.focal_correction,
+        depth_scale=args.depth_scale,
     )
     if getattr(args, "video", None):
         return _detect_video(args, detector, options)

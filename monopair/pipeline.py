@@ -39,6 +39,15 @@ class PipelineOptions:
     # see DecodeConfig.pair_score_threshold; None: the one the model's refinement default was
     # measured with (ModelInfo.refine_pair_score_threshold)
     pair_score_threshold: float | None = None
+    # depth (and sigma_z) x this (DecodeConfig.depth_scale); None: the model's, measured for
+    # real photographs (ModelInfo.depth_scale). Rendered frames are measured at 1, their own.
+    depth_scale: float | None = None
+
+
+# The depth scale renderings are measured at: the network reads the kind of frames it was
+# trained on without bias (``monopair adapt-depth --rendered``: 1.000); a model's own
+# ``depth_scale`` is for real photographs.
+RENDERED_DEPTH_SCALE = 1.0
 
 
 @dataclass
@@ -120,10 +129,16 @@ class Detector:
             return self.model.info.refine_pair_score_threshold
         return options.pair_score_threshold
 
+    def depth_scale(self, options: PipelineOptions) -> float:
+        """The depth scale ``options`` get (None: the model's, for real photographs)."""
+        if options.depth_scale is None:
+            return self.model.info.depth_scale
+        return options.depth_scale
+
     def decode_config(self, options: PipelineOptions) -> DecodeConfig:
         """How ``postprocess`` decodes under ``options``: theirs plus the model's measured
         facts (training focal, sigma scales, depth confidence and reference, NMS, recommended
-        threshold, the pairs' score threshold)."""
+        threshold, the pairs' score threshold, the depth scale)."""
         info = self.model.info
         return DecodeConfig(
             score_threshold=self.score_threshold(options),
@@ -135,6 +150,7 @@ class Detector:
             depth_confidence=info.depth_confidence,
             depth_reference=info.depth_reference,
             nms_iou=info.nms_iou,
+            depth_scale=self.depth_scale(options),
         )
 
     def refines(self, options: PipelineOptions) -> bool:

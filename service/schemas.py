@@ -12,6 +12,7 @@ from typing import Any, Literal, get_type_hints
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 
+from models.runtime import DEPTH_SCALE_RANGE
 from monopair.pipeline import PipelineOptions
 from solver.refine import RefineSummary
 
@@ -75,6 +76,13 @@ class OptionFields(_Strict):
     focal_correction: bool = Field(
         default=False, description="scale depth by fx / the training camera's fx"
     )
+    depth_scale: float | None = Field(
+        default=None,
+        ge=DEPTH_SCALE_RANGE[0],
+        le=DEPTH_SCALE_RANGE[1],
+        description="multiply depth and sigma_z by this; unset: the model's, measured for real "
+        "photographs from the camera height (GET /v1/model: depth_scale); 1 for renderings",
+    )
 
     def to_options(self) -> PipelineOptions:
         """The pipeline options these fields ask for (unset ones: the model's defaults)."""
@@ -82,6 +90,7 @@ class OptionFields(_Strict):
             score_threshold=self.score_threshold,
             refine=self.refine,
             focal_correction=self.focal_correction,
+            depth_scale=self.depth_scale,
         )
 
 

@@ -38,8 +38,9 @@ def test_moved_along_rays_keeps_the_projection_and_alpha():
 
 def test_frame_scale_reads_heights_and_shrinks_with_few_cars():
     high = _cars([1.8, 1.8, 1.8, 1.8], [10.0, 15.0, 20.0, 25.0])
-    assert np.isclose(frame_scale(high, 1.65, n0=0.0), 1.65 / 1.8)
-    assert np.isclose(frame_scale(high, 1.65, n0=4.0), 1.0 + 0.5 * (1.65 / 1.8 - 1.0))
+    on_road = (1.65 - 0.75) / (1.8 - 0.75)  # the centre's y, 0.75 m above the bottom, scales
+    assert np.isclose(frame_scale(high, 1.65, n0=0.0), on_road)
+    assert np.isclose(frame_scale(high, 1.65, n0=4.0), 1.0 + 0.5 * (on_road - 1.0))
     assert frame_scale(_cars([1.8], [10.0], score=0.2), 1.65, n0=0.0) == 1.0  # none confident
     assert frame_scale(_cars([0.5], [10.0]), 1.65, n0=0.0) == 1.0  # implausible height: ignored
     assert frame_scale(_cars([3.0, 3.0], [10.0, 12.0]), 1.65, n0=0.0) == 0.8  # clipped

@@ -188,15 +188,18 @@ def test_only_detections_at_the_recorded_pair_threshold_join_pairs(tmp_path):
 def test_the_score_uses_the_depth_confidence_the_model_records(tmp_path):
     pytest.importorskip("onnx")
     from models.runtime import ModelError, describe
-    from monopair.pipeline import Detector, PipelineOptions
+    from monopair.pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
 
     def model_with(scoring: dict):
         return _model_with(tmp_path, "scoring", scoring)
 
     image, camera = _noise_frame()
     detector = Detector(model_with({"depth_confidence": 0.0}))
-    # every peak kept, so both rankings see the same detections
-    options = PipelineOptions(score_threshold=0.0, refine=False, max_detections=64)
+    # every peak kept, so both rankings see the same detections; depths as the network reads
+    # them, before the model's depth scale for photographs (the score is computed before it)
+    options = PipelineOptions(
+        score_threshold=0.0, refine=False, max_detections=64, depth_scale=RENDERED_DEPTH_SCALE
+    )
     outputs, affine = detector.infer(image)
     plain = detector.postprocess(outputs, affine, (1242, 375), camera, options).detections
     ranked_model = Detector(model_with({"depth_confidence": 10.0}))
@@ -359,7 +362,7 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     from models.runtime import METADATA_PREFIX
     from monopair.calibrate import Frames, evaluate_val, refinement_verdict, write_metadata
     from monopair.cli import main
-    from monopair.pipeline import Detector, PipelineOptions
+    from monopair.pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
 
     root = tmp_path / "d"
     assert main(["synth", str(root), "--frames", "5", "--seed", "4", "--workers", "1"]) == 0
@@ -367,8 +370,13 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     shipped = Detector(DEFAULT_MODEL).model.info
     ds = KittiDataset(root)
     frames = Frames(Detector(DEFAULT_MODEL), ds, ds.frames("val"), "infer")
-    # pairs among the detections at the recommended threshold, as calibrate measures
-    options = PipelineOptions(score_threshold=0.1, pair_score_threshold=shipped.score_threshold)
+    # pairs among the detections at the recommended threshold, renderings at their own depth
+    # scale, as calibrate measures
+    options = PipelineOptions(
+        score_threshold=0.1,
+        pair_score_threshold=shipped.score_threshold,
+        depth_scale=RENDERED_DEPTH_SCALE,
+    )
     reports = {r: evaluate_val(frames, options, refine=r == "on") for r in ("off", "on")}
     measured = refinement_verdict(reports, len(frames.frames))
     fp32_verdict = {k: v for k, v in shipped.refinement.items() if k != "calibrated_file_verdict"}

@@ -374,6 +374,10 @@ BAD_REQUESTS: list[tuple[str, dict[str, Any], int, str, str | None]] = [
      400, "bad_request", None),
     ("threshold > 1", {"fields": PINHOLE | {"score_threshold": "2"}}, 422, "invalid_field",
      "score_threshold"),
+    ("depth scale 0", {"fields": PINHOLE | {"depth_scale": "0"}}, 422, "invalid_field",
+     "depth_scale"),
+    ("depth scale 5", {"json": {"image": "a", **PINHOLE, "depth_scale": 5}}, 422,
+     "invalid_field", "depth_scale"),
     ("format xml", {"fields": PINHOLE | {"format": "xml"}}, 422, "invalid_field", "format"),
     ("refine maybe", {"fields": PINHOLE | {"refine": "maybe"}}, 422, "invalid_field", "refine"),
     ("no image", {"image": None, "fields": PINHOLE}, 422, "missing_field", "image"),
@@ -504,6 +508,26 @@ def test_model_metadata(client: httpx.Client, library: Detector, model_path: Pat
     info = library.model.info
     assert meta["score_threshold"] == info.score_threshold
     assert meta["depth_confidence"] == info.depth_confidence
+    assert meta["depth_scale"] == info.depth_scale
+
+
+def test_a_request_sets_the_depth_scale(
+    client: httpx.Client, library: Detector, frame_png: bytes
+) -> None:
+    """``depth_scale`` in a request replaces the model's (renderings are measured at 1)."""
+    K = "721.5377 0 609.5593 0 721.5377 172.854 0 0 1"  # = PINHOLE
+    for scale in (1.0, 0.8):
+        fields = PINHOLE | ALL_CLASSES_OPTIONS | {"depth_scale": str(scale), "refine": "false"}
+        body = post_detect(client, frame_png, fields).json()
+        expected = library_dict(
+            library, frame_png, K, score_threshold=0.0, refine=False, depth_scale=scale
+        )
+        assert comparable(body) == expected
+    z = [d["uncertainty"]["sigma_z"] for d in body["detections"]]
+    plain = library_dict(library, frame_png, K, score_threshold=0.0, refine=False, depth_scale=1.0)
+    assert z == pytest.approx(
+        [0.8 * d["uncertainty"]["sigma_z"] for d in plain["detections"]], abs=1e-4
+    )
 
 
 def test_unset_score_threshold_is_the_models_recommendation(

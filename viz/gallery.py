@@ -156,7 +156,7 @@ def render_frame(
 ) -> FrameEntry:
     """Detect with refinement off and on, render both with the ground truth, write a JPEG."""
     from monopair.images import decode_image
-    from monopair.pipeline import PipelineOptions
+    from monopair.pipeline import RENDERED_DEPTH_SCALE, PipelineOptions
 
     image = decode_image(dataset.image_path(frame).read_bytes())
     calib = dataset.calib(frame).camera
@@ -164,7 +164,9 @@ def render_frame(
     results: list[DetectionResult] = []
     renderings = []
     for refine in (False, True):
-        options = PipelineOptions(score_threshold=score_threshold, refine=refine)
+        options = PipelineOptions(
+            score_threshold=score_threshold, refine=refine, depth_scale=RENDERED_DEPTH_SCALE
+        )
         result = detector.detect(image, calib, options)
         results.append(result)
         renderings.append(render_result(image, result, calib, detector.classes, truth))

@@ -1,0 +1,104 @@
+"""The depth scale of real photographs: read from car bottoms and the camera height
+(``monopair adapt-depth``), stored in the model, applied along the viewing rays."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from models import geometry
+from models.runtime import DEFAULT_MODEL, METADATA_PREFIX
+from models.types import Calibration, Detections
+from monopair.depth_scale import MIN_CARS, GroundPrior, estimate, ground_ratios
+
+P = np.array([[721.5, 0.0, 609.6, 44.9], [0.0, 721.5, 172.9, 0.2], [0.0, 0.0, 1.0, 0.003]])
+
+
+def _cars_on_the_road(prior: GroundPrior, depth_factor: float, n: int = 40) -> Detections:
+    """Cars standing on ``prior``'s road whose depths a network read ``depth_factor`` x too far,
+    plus a pedestrian, a low-scored car, a car in the air and one too near: all on the road."""
+    rng = np.random.default_rng(0)
+    z = rng.uniform(6.0, 35.0, n)
+    x = rng.uniform(-8.0, 8.0, n)
+    bottom = np.stack([x, prior.y_at(z), z], axis=1)  # true bottom centres
+    h = np.full(n, 1.5)
+    centre = bottom - np.stack([np.zeros(n), h / 2, np.zeros(n)], axis=1)
+    uvw = np.c_[centre, np.ones(n)] @ P.T
+    uv = uvw[:, :2] / uvw[:, 2:]
+    depth = centre[:, 2] * depth_factor
+    seen = geometry.backproject(P, uv[:, 0], uv[:, 1], depth)
+    cls = np.zeros(n, np.int64)
+    cls[0] = 1
+    score = np.full(n, 0.5)
+    score[1] = 0.2
+    location = geometry.center_to_bottom(seen, h)
+    location[2, 1] = 0.5  # above the road: not standing on it
+    location[3, 2] = 3.0  # nearer than 4 m
+    return Detections(
+        cls=cls, score=score, bbox=np.zeros((n, 4)), dims=np.c_[h, h, 2 * h],
+        location=location, rotation_y=np.zeros(n), alpha=np.zeros(n), center_uv=uv,
+        depth=depth, sigma_depth=np.ones(n), sigma_uv=np.ones(n),
+        sigma_location=np.ones((n, 3)), refined=np.zeros(n, bool),
+    )  # fmt: skip
+
+
+def test_car_bottoms_tell_how_far_off_the_depths_are():
+    prior = GroundPrior(1.639, 0.0029)
+    ratios = ground_ratios(_cars_on_the_road(prior, 1.0 / 0.95), prior, min_score=0.3)
+    assert ratios.size == 40 - 4  # the pedestrian, the low score, in the air, too near: out
+    # the centre's y scales with depth along its ray; the prior's slope is read at the
+    # (wrong) depth
+    assert np.median(ratios) == pytest.approx(0.95, abs=0.006)
+    unbiased = ground_ratios(_cars_on_the_road(prior, 1.0), prior, min_score=0.3)
+    assert unbiased == pytest.approx(1.0)
+    flat = ground_ratios(_cars_on_the_road(prior, 1.0), GroundPrior(1.639), min_score=0.3)
+    assert np.median(flat) < 1.0  # a flat road under a sloping one reads the far cars as too far
+
+
+def test_the_estimate_needs_enough_cars_and_brackets_its_median():
+    ratios = np.random.default_rng(1).normal(0.95, 0.05, 200)
+    found = estimate(ratios, frames=20)
+    assert found.scale == pytest.approx(np.median(ratios))
+    assert found.interval_90[0] < found.scale < found.interval_90[1]
+    assert found.interval_90[1] - found.interval_90[0] < 0.03
+    assert (found.cars, found.frames) == (200, 20)
+    with pytest.raises(ValueError, match=f"only {MIN_CARS - 1} confident cars on 3 frames"):
+        estimate(ratios[: MIN_CARS - 1], frames=3)
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_the_models_depth_scale_moves_detections_along_their_rays(tmp_path):
+    pytest.importorskip("onnx")  # the train extra rewrites metadata
+    from models.runtime import ModelError, describe
+    from monopair.calibrate import write_metadata
+    from monopair.pipeline import Detector, PipelineOptions
+
+    def model_with(entry: dict, name: str = "m.onnx"):
+        out = tmp_path / name
+        write_metadata(DEFAULT_MODEL, out, {f"{METADATA_PREFIX}depth_scale": json.dumps(entry)})
+        return out
+
+    image = np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8)
+    camera = Calibration(P)
+    options = PipelineOptions(score_threshold=0.0, refine=False, max_detections=64)
+    adapted = Detector(model_with({"scale": 0.9, "cars": 30}))
+    assert adapted.model.info.depth_scale == 0.9
+    assert describe(adapted.model.info)["depth_adaptation"]["cars"] == 30
+    scaled = adapted.detect(image, camera, options).detections
+    plain = adapted.detect(image, camera, replace(options, depth_scale=1.0)).detections
+    assert len(scaled) == len(plain) > 0
+    assert scaled.depth == pytest.approx(0.9 * plain.depth)
+    assert scaled.sigma_depth == pytest.approx(0.9 * plain.sigma_depth)
+    # the score, its threshold and so which objects are found do not change: only depths do
+    for same in ("score", "bbox", "center_uv", "dims", "alpha"):
+        assert getattr(scaled, same) == pytest.approx(getattr(plain, same))
+    centre = geometry.backproject(
+        P, plain.center_uv[:, 0], plain.center_uv[:, 1], 0.9 * plain.depth
+    )
+    assert scaled.location == pytest.approx(geometry.center_to_bottom(centre, plain.dims[:, 0]))
+    for bad in (0.0, 3.0, "x", True, None):
+        with pytest.raises(ModelError, match="bad calibration metadata.*depth_scale"):
+            Detector(model_with({"scale": bad}, "bad.onnx"))
