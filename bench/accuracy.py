@@ -171,14 +171,15 @@ def real_table(rendered_off: dict, rendered_on: dict, *reals: dict) -> str:
             f"{car['loose']['bev']['AP40'][1]:.2f} | {car['loose']['3d']['AP40'][1]:.2f} | "
             f"{car['strict']['3d']['AP40'][1]:.2f} | |"
         )
-    for real, name in ((real, name) for real in reals for name in ("off", "on")):
-        r = real[name]
-        lines.append(
-            f"| real ({real['frames']} frames), depth x{real['depth_scale']:g} | {name} | "
-            f"{r['car_2d_ap40_0.7'][1]:.2f} | "
-            f"{r['car_bev_ap40_0.5'][1]:.2f} | {r['car_3d_ap40_0.5'][1]:.2f} | | "
-            f"{100 * r['car_recall']:.0f}% / {r['fp_per_frame']:.2f} |"
-        )
+    for real in reals:
+        for name in ("off", "on"):
+            r = real[name]
+            lines.append(
+                f"| real ({real['frames']} frames), depth x{real['depth_scale']:g} | {name} | "
+                f"{r['car_2d_ap40_0.7'][1]:.2f} | "
+                f"{r['car_bev_ap40_0.5'][1]:.2f} | {r['car_3d_ap40_0.5'][1]:.2f} | | "
+                f"{100 * r['car_recall']:.0f}% / {r['fp_per_frame']:.2f} |"
+            )
     return "\n".join(lines)
 
 

@@ -84,7 +84,8 @@ class DecodeConfig:
     # Depth and sigma_z x this once the score has read them (the score's depth confidence and
     # threshold were measured on renderings, at 1): the network's depth bias on the images'
     # domain, measured without labels from the camera height (``monopair adapt-depth``: below
-    # 1 on real photographs, 1 on renderings). It moves objects along their rays, nothing else.
+    # 1 on real photographs, 1 on renderings). Objects move along their rays; the pair
+    # distances are kept as read.
     depth_scale: float = 1.0
     # Class-wise 2D NMS: of two boxes of one class overlapping by more than this IoU only the
     # higher-scored is kept (None: the 3x3 peak rule alone, the paper's). Measured per model
@@ -161,8 +162,8 @@ def decode(
     reference = depth if config.depth_reference is None else config.depth_reference
     with np.errstate(divide="ignore", invalid="ignore"):
         scores = scores * np.exp(-config.depth_confidence * sigma_z / reference)
-    if config.depth_scale != 1.0:  # after the score, whose threshold renderings measured
-        depth, sigma_z = depth * config.depth_scale, sigma_z * config.depth_scale
+    # after the score, whose depth confidence and threshold renderings measured
+    depth, sigma_z = depth * config.depth_scale, sigma_z * config.depth_scale
 
     inverse = np.linalg.inv(input_affine)
     scale = float(input_affine[0, 0])

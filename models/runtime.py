@@ -135,37 +135,36 @@ class ModelInfo:
 DEPTH_SCALE_RANGE = (0.5, 2.0)
 
 
+def _finite_in(value: object, low: float, high: float) -> bool:
+    """Whether ``value`` is a number (not a bool), finite, within [low, high]."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    return math.isfinite(value) and low <= value <= high
+
+
 def calibration_from_metadata(meta: dict[str, str]) -> tuple[SigmaScale, dict, dict, dict]:
     """The sigma scales, the refinement verdict and the scoring ``monopair calibrate`` stored,
     and the depth adaptation of ``monopair adapt-depth`` (defaults when absent); raises
     ValueError / KeyError / TypeError on malformed entries."""
     text = meta.get("sigma_scale")
     scale = SigmaScale.from_json(text) if text else SigmaScale()
-    keys = ("refinement", "scoring", "depth_scale")
+    keys = ("refinement", "scoring", "depth_adaptation")
     refinement, scoring, adaptation = (json.loads(meta.get(k, "{}") or "{}") for k in keys)
     for key, value in zip(keys, (refinement, scoring, adaptation), strict=True):
         if not isinstance(value, dict):
             raise TypeError(f"{key} must be a JSON object, got {type(value).__name__}")
-    low, high = DEPTH_SCALE_RANGE
-    depth_scale = adaptation.get("scale", 1.0)
-    if not (
-        isinstance(depth_scale, int | float) and not isinstance(depth_scale, bool)
-        and math.isfinite(depth_scale) and low <= depth_scale <= high
-    ):  # fmt: skip
-        raise ValueError(
-            f"depth_scale.scale must be a number in [{low}, {high}], got {depth_scale!r}"
-        )
     bounded = (
-        ("scoring", scoring, "depth_confidence", float("inf")),
-        ("scoring", scoring, "score_threshold", 1.0),
-        ("refinement", refinement, "pair_score_threshold", 1.0),
+        ("scoring", scoring, "depth_confidence", 0.0, float("inf"), 0.0),
+        ("scoring", scoring, "score_threshold", 0.0, 1.0, 0.0),
+        ("refinement", refinement, "pair_score_threshold", 0.0, 1.0, 0.0),
+        # a recorded adaptation must say its scale
+        ("depth_adaptation", adaptation, "scale", *DEPTH_SCALE_RANGE, None if adaptation else 1.0),
     )
-    for group, entries, key, upper in bounded:
-        value = entries.get(key, 0.0)
-        number = isinstance(value, int | float) and not isinstance(value, bool)
-        if not number or not (math.isfinite(value) and 0 <= value <= upper):
+    for group, entries, key, low, high, default in bounded:
+        value = entries.get(key, default)
+        if not _finite_in(value, low, high):
             raise ValueError(
-                f"{group}.{key} must be a finite number in [0, {upper:g}], got {value!r}"
+                f"{group}.{key} must be a finite number in [{low:g}, {high:g}], got {value!r}"
             )
     reference = scoring.get("depth_reference")
     if reference is not None and not (

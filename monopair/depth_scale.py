@@ -2,14 +2,14 @@
 the camera's height.
 
 The network's depth is that of the object's 3D centre, which moves along its viewing ray
-(eq. 2): at s x the depth its y is s y_c, and its bottom s y_c + h / 2. The road under a
-car-mounted camera lies at a known height: KITTI's car bottoms follow y = 1.639 + 0.0029 z
-(``KITTI_GROUND``, a line fitted to the Car labels at 4-40 m of the train split). So
-(prior y(z) - h / 2) / y_c is the depth factor that puts a car on the road, and its median
-over a model's confident cars on unlabelled frames is the factor its depths need on frames
-like those: 1.00 on renderings, where the model was trained, and less on KITTI's real
-photographs, which it reads too far (model card). ``DecodeConfig.depth_scale`` applies it;
-the command writes it into the model's metadata.
+(eq. 2): at s x the depth (y_c, z) becomes (s y_c, s z), and its bottom's y s y_c + h / 2. The
+road under a car-mounted camera lies at a known height: KITTI's car bottoms follow
+y = H + k z, H = 1.639 m, k = 0.0029 (``KITTI_GROUND``, a line fitted to the Car labels at
+4-40 m of the train split). So s = (H - h / 2) / (y_c - k z) puts a car on the road, and its
+median over a model's confident cars on unlabelled frames is the factor its depths need on
+frames like those: about 1 on renderings, where the model was trained, and less on KITTI's
+real photographs, which it reads too far (model card). ``DecodeConfig.depth_scale`` applies
+it; the command writes it into the model's metadata (``monopair.depth_adaptation``).
 
     monopair adapt-depth models/weights/monopair_lite_int8.onnx \
         --frames ../shared/kitti_raw/2011_09_26_drive_0052 \
@@ -51,9 +51,6 @@ class GroundPrior:
     height: float
     slope: float = 0.0
 
-    def y_at(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
-        return self.height + self.slope * np.asarray(z, dtype=np.float64)
-
 
 KITTI_GROUND = GroundPrior(height=1.639, slope=0.0029)
 
@@ -76,14 +73,14 @@ def ground_ratios(
     car_class: int = 0,
     depth_range: tuple[float, float] = DEPTH_RANGE,
 ) -> NDArray[np.float64]:
-    """(prior y(z) - h / 2) / y_c of each car scoring >= ``min_score`` whose centre is more
+    """(H - h / 2) / (y_c - k z) of each car scoring >= ``min_score`` whose centre is more
     than MIN_CENTRE_Y below the camera, at a depth within ``depth_range``: the depth factor
-    that puts it on the road (y_c: its centre's y, h: its height)."""
+    that puts it on the road y = H + k z (y_c, z: its centre, h: its height)."""
     half = 0.5 * detections.dims[:, 0]
     y_centre, z = detections.location[:, 1] - half, detections.location[:, 2]
     cars = (detections.cls == car_class) & (detections.score >= min_score)
     cars &= (y_centre > MIN_CENTRE_Y) & (z > depth_range[0]) & (z < depth_range[1])
-    return (prior.y_at(z[cars]) - half[cars]) / y_centre[cars]
+    return (prior.height - half[cars]) / (y_centre[cars] - prior.slope * z[cars])
 
 
 def estimate(
@@ -122,6 +119,15 @@ def frame_ratios(
     return np.concatenate(ratios) if ratios else np.zeros(0), count
 
 
+def _record(found: DepthScaleEstimate) -> dict:
+    return {
+        "scale": round(found.scale, 4),
+        "interval_90": [round(v, 4) for v in found.interval_90],
+        "cars": found.cars,
+        "frames": found.frames,
+    }
+
+
 def _summary(name: str, found: DepthScaleEstimate) -> str:
     low, high = found.interval_90
     return (
@@ -147,11 +153,7 @@ def main(args: argparse.Namespace) -> int:
     if not low <= real.scale <= high:
         raise ValueError(f"measured depth scale {real.scale:.3f} is outside [{low}, {high}]")
     print(_summary(f"{Path(args.frames).name} (unlabelled)", real))
-    record: dict = {
-        "scale": round(real.scale, 4),
-        "interval_90": [round(v, 4) for v in real.interval_90],
-        "cars": real.cars,
-        "frames": real.frames,
+    record = _record(real) | {
         "frames_from": Path(args.frames).name,
         "min_score": args.min_score,
         "ground": asdict(prior),
@@ -164,15 +166,10 @@ def main(args: argparse.Namespace) -> int:
         )
         check = estimate(*frame_ratios(detector, rendered, prior, args.min_score))
         print(_summary(f"{Path(args.rendered).name} (rendered, not applied)", check))
-        record["rendered_check"] = {
-            "scale": round(check.scale, 4),
-            "interval_90": [round(v, 4) for v in check.interval_90],
-            "cars": check.cars,
-            "frames": check.frames,
-        }
+        record["rendered_check"] = _record(check)
     out = Path(args.out) if args.out else model
-    write_metadata(model, out, {f"{METADATA_PREFIX}depth_scale": json.dumps(record)})
-    print(f"wrote depth_scale {record['scale']} into {out}")
+    write_metadata(model, out, {f"{METADATA_PREFIX}depth_adaptation": json.dumps(record)})
+    print(f"wrote depth_adaptation (scale {record['scale']}) into {out}")
     if args.json:
         Path(args.json).write_text(json.dumps(record, indent=1) + "\n")
     return 0

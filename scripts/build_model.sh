@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # From a training checkpoint to the committed default model, measured (the model card's
 # numbers): export, calibrate the sigmas and decide the refinement default, int8, the int8
-# file's own refinement default, accuracy.
-#   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 [REAL_DEV_ROOT]
+# file's own refinement default, its depth scale for photographs, accuracy.
+#   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 [REAL_DEV_ROOT [RAW_DRIVE]]
+# RAW_DRIVE: unlabelled real frames with calib.txt (../shared/kitti_raw/2011_09_26_drive_0052)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ckpt=$1 data=$2 real=${3:-}
+ckpt=$1 data=$2 real=${3:-} raw=${4:-}
 fp32=models/weights/monopair_lite.onnx
 int8=models/weights/monopair_lite_int8.onnx
 py=.venv/bin/python
@@ -49,6 +50,13 @@ $py -m bench.quantize --model "$fp32" --data "$data" --frames "$int8_frames" --o
 # gained (model card, "Stage 18")
 .venv/bin/monopair calibrate "$int8" --refinement-only --data "$data" \
     --val-split configs/splits/val_eval.txt --json docs/refinement_int8.json
+# The depth scale real photographs need, from the camera height on unlabelled real frames
+# (monopair adapt-depth; renderings are measured at 1 everywhere below)
+if [ -n "$raw" ]; then
+    .venv/bin/monopair adapt-depth "$int8" --frames "$raw" --calib "$raw/calib.txt" \
+        --rendered "$data" --rendered-split configs/splits/val_calib.txt \
+        --json docs/depth_scale_lite_int8.json
+fi
 # The int8 model is the one served (models.runtime.DEFAULT_MODEL): the full val is its
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
     --model "$int8" --json docs/accuracy.json | tee runs/accuracy_int8.md

@@ -23,7 +23,7 @@ def _cars_on_the_road(prior: GroundPrior, depth_factor: float, n: int = 40) -> D
     rng = np.random.default_rng(0)
     z = rng.uniform(6.0, 35.0, n)
     x = rng.uniform(-8.0, 8.0, n)
-    bottom = np.stack([x, prior.y_at(z), z], axis=1)  # true bottom centres
+    bottom = np.stack([x, prior.height + prior.slope * z, z], axis=1)  # true bottom centres
     h = np.full(n, 1.5)
     centre = bottom - np.stack([np.zeros(n), h / 2, np.zeros(n)], axis=1)
     uvw = np.c_[centre, np.ones(n)] @ P.T
@@ -49,12 +49,12 @@ def test_car_bottoms_tell_how_far_off_the_depths_are():
     prior = GroundPrior(1.639, 0.0029)
     ratios = ground_ratios(_cars_on_the_road(prior, 1.0 / 0.95), prior, min_score=0.3)
     assert ratios.size == 40 - 4  # the pedestrian, the low score, in the air, too near: out
-    # the centre's y scales with depth along its ray; the prior's slope is read at the
-    # (wrong) depth
-    assert np.median(ratios) == pytest.approx(0.95, abs=0.006)
+    # the centre (y_c, z) scales with depth along its ray: exact, the road's slope included
+    assert ratios == pytest.approx(0.95, rel=1e-4)  # (P2 sits 6 cm off the label frame)
     unbiased = ground_ratios(_cars_on_the_road(prior, 1.0), prior, min_score=0.3)
     assert unbiased == pytest.approx(1.0)
     flat = ground_ratios(_cars_on_the_road(prior, 1.0), GroundPrior(1.639), min_score=0.3)
+    assert flat.size == 40 - 4
     assert np.median(flat) < 1.0  # a flat road under a sloping one reads the far cars as too far
 
 
@@ -78,7 +78,9 @@ def test_the_models_depth_scale_moves_detections_along_their_rays(tmp_path):
 
     def model_with(entry: dict, name: str = "m.onnx"):
         out = tmp_path / name
-        write_metadata(DEFAULT_MODEL, out, {f"{METADATA_PREFIX}depth_scale": json.dumps(entry)})
+        write_metadata(
+            DEFAULT_MODEL, out, {f"{METADATA_PREFIX}depth_adaptation": json.dumps(entry)}
+        )
         return out
 
     image = np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8)
@@ -99,6 +101,36 @@ def test_the_models_depth_scale_moves_detections_along_their_rays(tmp_path):
         P, plain.center_uv[:, 0], plain.center_uv[:, 1], 0.9 * plain.depth
     )
     assert scaled.location == pytest.approx(geometry.center_to_bottom(centre, plain.dims[:, 0]))
-    for bad in (0.0, 3.0, "x", True, None):
-        with pytest.raises(ModelError, match="bad calibration metadata.*depth_scale"):
-            Detector(model_with({"scale": bad}, "bad.onnx"))
+    for bad in ({"scale": v} for v in (0.0, 3.0, "x", True, None, float("nan"))):
+        with pytest.raises(ModelError, match="bad calibration metadata.*depth_adaptation.scale"):
+            Detector(model_with(bad, "bad.onnx"))
+    with pytest.raises(ModelError, match="depth_adaptation.scale .* got None"):  # no scale said
+        Detector(model_with({"Scale": 0.9}, "typo.onnx"))
+    assert Detector(model_with({}, "none.onnx")).model.info.depth_scale == 1.0
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_adapt_depth_measures_renderings_at_about_one_and_does_not_compound(tmp_path):
+    """``monopair adapt-depth`` on renderings (where the network was trained) writes a scale
+    near 1; run again on the file it wrote, it measures the same: the network's depths as
+    read, not the scaled ones. Too few cars is a clear error."""
+    pytest.importorskip("onnx")
+    from models.runtime import OnnxModel
+    from monopair.cli import main
+
+    root = tmp_path / "d"
+    assert main(["synth", str(root), "--frames", "12", "--seed", "3", "--workers", "1"]) == 0
+    images, calib = root / "training" / "image_2", root / "training" / "calib" / "000000.txt"
+    first, second = tmp_path / "a.onnx", tmp_path / "b.onnx"
+    args = ["adapt-depth", "--frames", str(images), "--calib", str(calib), "--min-score", "0.2"]
+    assert main([*args[:1], str(DEFAULT_MODEL), *args[1:], "--out", str(first)]) == 0
+    measured = OnnxModel(first).info.depth_adaptation
+    assert measured["cars"] >= MIN_CARS and measured["frames"] == 12
+    assert 0.9 < measured["scale"] < 1.1  # procedural frames, one camera: renderings
+    assert main([*args[:1], str(first), *args[1:], "--json", str(tmp_path / "r.json")]) == 0
+    assert OnnxModel(first).info.depth_adaptation == measured  # rewritten in place, same
+    assert json.loads((tmp_path / "r.json").read_text()) == measured
+    few = [*args[:1], str(DEFAULT_MODEL), *args[1:4], str(calib), "--out", str(second)]
+    few[few.index("--frames") + 1] = str(images / "000000.png")
+    assert main([*few, "--min-score", "0.99"]) == 2  # "only 0 confident cars ..."
+    assert not second.exists()

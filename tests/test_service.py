@@ -508,14 +508,22 @@ def test_model_metadata(client: httpx.Client, library: Detector, model_path: Pat
     info = library.model.info
     assert meta["score_threshold"] == info.score_threshold
     assert meta["depth_confidence"] == info.depth_confidence
-    assert meta["depth_scale"] == info.depth_scale
+    recorded = json.loads(info.metadata.get("depth_adaptation", "{}"))  # adapt-depth's record
+    assert meta["depth_scale"] == recorded.get("scale", 1.0)
 
 
 def test_a_request_sets_the_depth_scale(
     client: httpx.Client, library: Detector, frame_png: bytes
 ) -> None:
-    """``depth_scale`` in a request replaces the model's (renderings are measured at 1)."""
+    """``depth_scale`` in a request replaces the model's (renderings are measured at 1);
+    unset, the model's."""
     K = "721.5377 0 609.5593 0 721.5377 172.854 0 0 1"  # = PINHOLE
+    fields = PINHOLE | ALL_CLASSES_OPTIONS | {"refine": "false"}
+    unset = comparable(post_detect(client, frame_png, fields).json())
+    model_scale = library.model.info.depth_scale
+    assert unset == library_dict(
+        library, frame_png, K, score_threshold=0.0, refine=False, depth_scale=model_scale
+    )
     for scale in (1.0, 0.8):
         fields = PINHOLE | ALL_CLASSES_OPTIONS | {"depth_scale": str(scale), "refine": "false"}
         body = post_detect(client, frame_png, fields).json()

@@ -1,5 +1,6 @@
-"""``monopair gallery``: render a few val frames with refinement off and on, side by side,
-into ``docs/img/gallery/`` and write ``docs/gallery.md``.
+"""``monopair gallery``: render a few rendered val frames with refinement off and on, side by
+side, into ``docs/img/gallery/`` and write ``docs/gallery.md``. Renderings are drawn at their
+own depth scale, 1 (``RENDERED_DEPTH_SCALE``), not the model's for photographs.
 
 Frames are chosen from the ground truth alone (evenly spread over the split among frames
 with at least ``min_objects`` objects and one same-class pair), never by how well the

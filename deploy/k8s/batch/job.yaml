@@ -3,6 +3,7 @@
 # files to /out (shared by all pods, one file per frame, so nothing has to be merged).
 #   kubectl apply -k deploy/k8s/batch      # then: kubectl wait --for=condition=complete job/monopair-batch
 #   monopair eval --gt DATA/training/label_2 --pred OUT --split DATA/ImageSets/val.txt
+# Real photographs get the model's depth scale; for renderings add --depth-scale 1 to the command.
 # Set the claims' names (data: the data set, read-only; out: the predictions) and, with
 # completions, N in the command: every frame lands in exactly one shard.
 apiVersion: batch/v1
