@@ -143,9 +143,9 @@ def main(args: argparse.Namespace) -> int:
         KITTI_GROUND.height if args.camera_height is None else args.camera_height,
         KITTI_GROUND.slope if args.ground_slope is None else args.ground_slope,
     )
-    images = image_files(Path(args.frames))
-    if not images:
-        raise ValueError(f"no images under {args.frames}")
+    images = image_files(Path(args.frames))  # none: FileNotFoundError, said by the CLI
+    if "Car" not in detector.classes:
+        raise ValueError(f"{model} has no Car class to read the road from ({detector.classes})")
     camera = read_calib(Path(args.calib)).camera
     jobs = tqdm([(path, camera) for path in images], desc="real frames", unit="frame")
     real = estimate(*frame_ratios(detector, jobs, prior, args.min_score))

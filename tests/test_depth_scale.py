@@ -110,7 +110,7 @@ def test_the_models_depth_scale_moves_detections_along_their_rays(tmp_path):
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
-def test_adapt_depth_measures_renderings_at_about_one_and_does_not_compound(tmp_path):
+def test_adapt_depth_measures_renderings_at_about_one_and_does_not_compound(tmp_path, capsys):
     """``monopair adapt-depth`` on renderings (where the network was trained) writes a scale
     near 1; run again on the file it wrote, it measures the same: the network's depths as
     read, not the scaled ones. Too few cars is a clear error."""
@@ -130,7 +130,10 @@ def test_adapt_depth_measures_renderings_at_about_one_and_does_not_compound(tmp_
     assert main([*args[:1], str(first), *args[1:], "--json", str(tmp_path / "r.json")]) == 0
     assert OnnxModel(first).info.depth_adaptation == measured  # rewritten in place, same
     assert json.loads((tmp_path / "r.json").read_text()) == measured
-    few = [*args[:1], str(DEFAULT_MODEL), *args[1:4], str(calib), "--out", str(second)]
-    few[few.index("--frames") + 1] = str(images / "000000.png")
-    assert main([*few, "--min-score", "0.99"]) == 2  # "only 0 confident cars ..."
+    one = tmp_path / "one"
+    one.mkdir()
+    (one / "000000.png").write_bytes((images / "000000.png").read_bytes())
+    few = [*args[:1], str(DEFAULT_MODEL), "--frames", str(one), "--calib", str(calib)]
+    assert main([*few, "--min-score", "0.99", "--out", str(second)]) == 2
+    assert "only 0 confident cars on 1 frames" in capsys.readouterr().err
     assert not second.exists()
