@@ -58,6 +58,11 @@ class TrainConfig:
     # more KITTI-layout roots (e.g. the same layouts rendered with another ``monopair synth
     # --seed``): their ``split`` frames join the training frames with all targets
     more_data: tuple[str, ...] = ()
+    # processes preparing samples (a GPU needs many: one sample is ~20 ms of CPU work)
+    num_workers: int = 1
+    # wall-clock budget: after BUDGET_PROBE_ITERS iterations the run is cut to the iterations
+    # that fit (None: all ``epochs``); the warm-up and LR drops follow the cut schedule
+    max_minutes: float | None = None
 
     @classmethod
     def from_file(cls, path: str | Path) -> TrainConfig:
@@ -116,6 +121,17 @@ def param_groups(net: MonoPairNet, cfg: TrainConfig) -> list[dict]:
     if encoder:
         groups.append({"params": encoder, "lr_scale": cfg.backbone_lr_scale})
     return groups
+
+
+BUDGET_PROBE_ITERS = 30  # iterations timed before a ``max_minutes`` run fixes its length
+
+
+def fitted_iterations(planned: int, done: int, elapsed_s: float, budget_s: float) -> int:
+    """The iterations a run can have: ``done`` took ``elapsed_s``, and at that pace the rest
+    of ``budget_s`` holds a whole number more, at most ``planned`` in all, at least ``done``."""
+    per_iter = elapsed_s / max(done, 1)
+    more = int(max(0.0, budget_s - elapsed_s) // per_iter) if per_iter > 0 else planned
+    return max(done, min(planned, done + more))
 
 
 def lr_factor(it: int, total: int, cfg: TrainConfig) -> float:
@@ -233,8 +249,9 @@ def train(
         batch_size=cfg.batch_size,
         shuffle=True,
         drop_last=len(dataset) >= cfg.batch_size,
-        num_workers=1,
+        num_workers=cfg.num_workers,
         persistent_workers=False,
+        pin_memory=device.type == "cuda",
         generator=torch.Generator().manual_seed(cfg.seed),
     )
     net = MonoPairNet(layout, cfg.network).to(device)
@@ -252,6 +269,8 @@ def train(
         data_info["init_from"] = cfg.init_from
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     total = cfg.epochs * len(loader)
+    start_it = start_epoch * len(loader)  # a resumed run times its own iterations
+    started = time.perf_counter()
     log_path = out / "log.csv"
     new_log = not (resume and log_path.exists())
     with open(log_path, "a" if not new_log else "w", newline="") as log_file:
@@ -265,6 +284,8 @@ def train(
             tic = time.perf_counter()
             for step, batch in enumerate(bar):
                 it = epoch * len(loader) + step
+                if it >= total:  # the time budget's cut
+                    break
                 for group in opt.param_groups:
                     group["lr"] = cfg.lr * group["lr_scale"] * lr_factor(it, total, cfg)
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
@@ -292,8 +313,22 @@ def train(
                         if k in ("total", "heatmap", "depth", "pair")
                     }
                 )
+                if cfg.max_minutes is not None and it + 1 == BUDGET_PROBE_ITERS + start_it:
+                    elapsed = time.perf_counter() - started
+                    fitted = fitted_iterations(
+                        total - start_it, it + 1 - start_it, elapsed, 60.0 * cfg.max_minutes
+                    )
+                    data_info["time_budget"] = {
+                        "minutes": cfg.max_minutes,
+                        "planned_iterations": total,
+                        "iterations": start_it + fitted,
+                        "s_per_iteration": round(elapsed / (it + 1 - start_it), 4),
+                    }
+                    total = start_it + fitted
             log_file.flush()
             save_checkpoint(ckpt_path, net, opt, epoch, cfg, data_info)
+            if epoch * len(loader) + len(loader) >= total:
+                break
     return ckpt_path
 
 

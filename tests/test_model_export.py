@@ -4,6 +4,7 @@ import csv
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -72,6 +73,43 @@ def test_resume_continues_from_the_last_epoch(smoke_run, tmp_path):
     after = (run / "log.csv").read_text().splitlines()
     assert len(after) > before
     assert {row.split(",")[0] for row in after[before:]} == {"2"}  # only epoch index 2 was trained
+
+
+def test_a_time_budget_cuts_the_run_and_its_schedule(smoke_run, tmp_path, monkeypatch):
+    """``max_minutes``: the run times its first iterations, keeps the ones that fit, and the
+    LR drops land at their fractions of the cut run, not of the planned one."""
+    import torch
+
+    import models.train
+    from models.train import BUDGET_PROBE_ITERS, fitted_iterations
+    from monopair.cli import main
+
+    assert fitted_iterations(1000, 30, 60.0, 600.0) == 300  # 2 s each: 270 more fit
+    assert fitted_iterations(100, 30, 60.0, 600.0) == 100  # never more than planned
+    assert fitted_iterations(100, 30, 60.0, 10.0) == 30  # over budget: stop now
+    asked = []
+
+    def sixty(planned, done, elapsed, budget):  # as if 60 iterations fit the budget
+        asked.append((planned, done, budget))
+        return 60
+
+    monkeypatch.setattr(models.train, "fitted_iterations", sixty)
+    config = json.loads(Path("configs/smoke.json").read_text()) | {"max_minutes": 0.5}
+    (tmp_path / "c.json").write_text(json.dumps(config))
+    run, data = tmp_path / "budget", smoke_run[0].parent / "data"
+    args = ["train", "--config", str(tmp_path / "c.json"), "--data", str(data), "--out", str(run)]
+    assert main([*args, "--epochs", "50"]) == 0
+    planned = asked[0][0]
+    assert asked == [(planned, BUDGET_PROBE_ITERS, 30.0)] and planned > 60
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    assert len(rows) == 60
+    budget = torch.load(run / "last.pt", map_location="cpu", weights_only=False)["data"]
+    assert budget["time_budget"]["iterations"] == 60
+    assert budget["time_budget"]["planned_iterations"] == planned
+    lr = [float(r["lr"]) for r in rows]  # drops at 0.65 and 0.85 of 60: iterations 39 and 51
+    base = config["lr"]
+    assert lr[38] == pytest.approx(base) and lr[39] == pytest.approx(0.1 * base)
+    assert lr[50] == pytest.approx(0.1 * base) and lr[51] == pytest.approx(0.01 * base)
 
 
 def test_a_second_stage_starts_from_the_first_stages_weights(smoke_run, tmp_path):

@@ -1,0 +1,69 @@
+"""The lent-GPU path (issue 13) on CPU: scripts/device_pack.sh packs what the device needs,
+scripts/device_train.sh renders, trains within its budget and exports what comes back."""
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("onnx")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _layouts(root: Path) -> Path:
+    """A KITTI-layout root (labels, calibs, ImageSets) of 8 procedural frames."""
+    from monopair.cli import main
+
+    layouts = root / "kitti"
+    args = ["synth", str(layouts), "--frames", "8", "--seed", "5", "--workers", "1"]
+    assert main([*args, "--val-fraction", "0.25"]) == 0
+    return layouts
+
+
+def test_device_pack_and_train_scripts_run_end_to_end_on_cpu(tmp_path):
+    from models.runtime import OnnxModel
+    from models.train import load_network
+
+    layouts = _layouts(tmp_path)
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for name in ("000000", "000001"):  # stand-ins for the unlabelled drive
+        shutil.copy(layouts / "training" / "image_2" / f"{name}.png", raw / f"{name}.png")
+    shutil.copy(layouts / "training" / "calib" / "000000.txt", raw / "calib.txt")
+    carry = tmp_path / "carry"
+    env = os.environ | {"PY": sys.executable, "DEST": str(carry), "WHEELS": "0"}
+    pack = ["bash", "scripts/device_pack.sh", str(layouts), str(raw)]
+    subprocess.run(pack, cwd=REPO, env=env, check=True, timeout=300)
+    assert sorted(p.name for p in (carry / "raw").iterdir()) == [
+        "000000.jpg", "000001.jpg", "calib.txt"
+    ]  # fmt: skip
+    work, run, out = tmp_path / "work", tmp_path / "run", tmp_path / "out"
+    smoke = json.loads((REPO / "configs" / "smoke.json").read_text())
+    config = smoke | {
+        "more_data": [str(work / "v2")],
+        "max_minutes": 5.0,
+        "real_frames": str(carry / "raw"),
+    }
+    (tmp_path / "gpu.json").write_text(json.dumps(config))
+    env = os.environ | {
+        "PY": sys.executable, "CARRY": str(carry), "CONFIG": str(tmp_path / "gpu.json"),
+        "WORK": str(work), "RUN": str(run), "OUT": str(out), "LIMIT": "6", "EPOCHS": "1",
+        "WORKERS": "1",
+    }  # fmt: skip
+    subprocess.run(["bash", "scripts/device_train.sh"], cwd=REPO, env=env, check=True, timeout=600)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "config.json", "device.onnx", "device.pt", "log.csv"
+    ]  # fmt: skip
+    assert OnnxModel(out / "device.onnx").info.flip_test
+    net, state = load_network(out / "device.pt")  # what build_model.sh exports again
+    assert "optimizer" not in state
+    assert state["data"]["more_data"] == [{"root": str(work / "v2"), "frames": 6}]
+    assert state["data"]["frames"] == 6 and state["data"]["real_frames"]["frames"] == 2
+    assert len(list(csv.DictReader((out / "log.csv").open()))) > 0
