@@ -73,3 +73,21 @@ def test_fourier_style_changes_no_target():
 def test_ranges_from_json_lists_are_tuples():
     augment = Augment(fourier_band=[0.01, 0.03], scale_range=[0.8, 1.2])  # type: ignore[arg-type]
     assert augment.fourier_band == (0.01, 0.03) and augment.scale_range == (0.8, 1.2)
+
+
+def test_fourier_style_is_the_full_fft_swap_to_rounding():
+    """The windowed transform gives what swapping amplitudes in full FFTs gives."""
+    rng = np.random.default_rng(6)
+    image, real = _image(rng), np.stack([_image(rng) // 2 + 40 for _ in range(3)])
+    for seed in range(5):
+        styled = fourier_style(image, real, np.random.default_rng(seed), band=(0.005, 0.05))
+        draw = np.random.default_rng(seed)  # the same draws: band, then the real frame
+        b = max(1, int(draw.uniform(0.005, 0.05) * min(H, W)))
+        target = real[int(draw.integers(len(real)))]
+        spectrum = np.fft.rfft2(image.astype(np.float64), axes=(0, 1))
+        low = np.ix_(np.r_[0 : b + 1, H - b : H], np.arange(b + 1))
+        swapped = spectrum.copy()
+        swapped[low] = _amplitude(target)[low] * np.exp(1j * np.angle(spectrum[low]))
+        full = np.fft.irfft2(swapped, s=(H, W), axes=(0, 1))
+        expected = np.clip(np.rint(full), 0, 255)
+        assert np.abs(styled - expected).max() <= 1 and np.mean(styled != expected) < 1e-3
