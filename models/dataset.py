@@ -156,12 +156,14 @@ def photometric_jitter(image: NDArray[np.uint8], rng: np.random.Generator) -> ND
     x: NDArray = image.astype(np.float32)
     grey = x.mean(axis=2, keepdims=True)
     x = grey + (x - grey) * rng.uniform(0.6, 1.4)  # saturation
-    x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean() * rng.uniform(0.7, 1.3)
+    mean = x.mean()
+    x = (x - mean) * rng.uniform(0.7, 1.3) + mean * rng.uniform(0.7, 1.3)
     sigma = rng.uniform(0.0, 1.2)
     if sigma > 0.3:
         x = cv2.GaussianBlur(x, (0, 0), sigma)
-    x += rng.normal(0.0, rng.uniform(0.0, 6.0), x.shape).astype(np.float32)
-    return np.clip(x, 0, 255).astype(np.uint8)
+    noise = rng.uniform(0.0, 6.0)
+    x += noise * rng.standard_normal(x.shape, dtype=np.float32)
+    return np.clip(x, 0, 255, out=x).astype(np.uint8)
 
 
 def real_blend(
