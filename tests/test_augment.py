@@ -1,6 +1,7 @@
 """Training-time appearance augmentation changes the image only, as it says."""
 
 import numpy as np
+import pytest
 
 from models import geometry
 from models.dataset import Augment, Frame, fourier_style, make_sample
@@ -48,7 +49,12 @@ def test_fourier_style_with_the_image_itself_is_the_identity():
     assert np.abs(styled.astype(int) - image).max() <= 1
 
 
-def test_fourier_style_changes_no_target():
+@pytest.mark.parametrize(
+    "only",
+    [{"fourier_style": 1.0}, {"photometric": 1.0}, {"real_blend": 1.0}],
+    ids=["fourier_style", "photometric", "real_blend"],
+)
+def test_appearance_augmentation_changes_no_target(only):
     rng = np.random.default_rng(4)
     P = np.array([[362.0, 0.0, 309.3, 23.4], [0.0, 362.0, 96.4, -0.18], [0.0, 0.0, 1.0, 0.005]])
     dims, loc, ry = np.array([[1.5, 1.6, 3.9]]), np.array([[-2.0, 1.7, 14.0]]), np.array([0.4])
@@ -59,8 +65,8 @@ def test_fourier_style_changes_no_target():
         alpha=geometry.rotation_y_to_alpha(ry, centre[:, 0], centre[:, 2]),
     )  # fmt: skip
     frame = Frame(image=_image(rng), objects=objects, dontcare=np.zeros((0, 4)), P=P)
-    real = np.full((2, H, W, 3), 90, np.uint8)
-    only_style = Augment(flip=0.0, scale_shift=0.0, fourier_style=1.0)
+    real = np.stack([_image(rng) // 2 + 30 for _ in range(2)])
+    only_style = Augment(**({"flip": 0.0, "scale_shift": 0.0} | only))
     plain = make_sample(frame, LAYOUT, np.random.default_rng(5), None)
     styled = make_sample(frame, LAYOUT, np.random.default_rng(5), only_style, real)
     assert set(plain) == set(styled)
