@@ -340,6 +340,7 @@ def run(args: argparse.Namespace) -> int:
         "max_frames": args.max_frames,
         "variant": args.variant,
         "split": args.split,
+        "init_from": args.init_from,
     }
     for key, value in overrides.items():
         if value is not None:

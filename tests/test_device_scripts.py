@@ -67,3 +67,22 @@ def test_device_pack_and_train_scripts_run_end_to_end_on_cpu(tmp_path):
     assert state["data"]["more_data"] == [{"root": str(work / "v2"), "frames": 6}]
     assert state["data"]["frames"] == 6 and state["data"]["real_frames"]["frames"] == 2
     assert len(list(csv.DictReader((out / "log.csv").open()))) > 0
+
+    # INIT: the pack carries a checkpoint (no optimizer) and the next run fine-tunes it
+    shutil.copy(run / "last.pt", tmp_path / "first.pt")
+    env_pack = os.environ | {
+        "PY": sys.executable, "DEST": str(carry), "WHEELS": "0", "INIT": str(tmp_path / "first.pt")
+    }  # fmt: skip
+    subprocess.run(pack, cwd=REPO, env=env_pack, check=True, timeout=300)
+    import torch
+
+    init = torch.load(carry / "init.pt", map_location="cpu", weights_only=False)
+    assert "optimizer" not in init and init["layout_hash"] == state["layout_hash"]
+    shutil.rmtree(out)
+    result = subprocess.run(
+        ["bash", "scripts/device_train.sh"], cwd=REPO, env=env | {"RUN": str(tmp_path / "run2")},
+        check=True, timeout=600, capture_output=True, text=True,
+    )  # fmt: skip
+    assert f"from {carry / 'init.pt'}" in result.stdout
+    _, tuned = load_network(out / "device.pt")
+    assert tuned["data"]["init_from"] == str(carry / "init.pt")
