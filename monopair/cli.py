@@ -74,7 +74,9 @@ def _train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variant", choices=("baseline", "sigma", "monopair"), default=None)
     p.add_argument("--split", default=None, help="ImageSets name or file (default from config)")
     p.add_argument(
-        "--init-from", default=None, help="start from this checkpoint's weights (config's init_from)"
+        "--init-from",
+        default=None,
+        help="start from this checkpoint's weights (config's init_from)",
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.set_defaults(handler=_lazy("models.train:run"))
