@@ -341,6 +341,7 @@ def run(args: argparse.Namespace) -> int:
         "variant": args.variant,
         "split": args.split,
         "init_from": args.init_from,
+        "max_minutes": args.max_minutes,
     }
     for key, value in overrides.items():
         if value is not None:

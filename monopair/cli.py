@@ -78,6 +78,12 @@ def _train(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="start from this checkpoint's weights (config's init_from)",
     )
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="wall-clock budget of the training loop; the LR schedule is cut to fit (config's)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.set_defaults(handler=_lazy("models.train:run"))
 

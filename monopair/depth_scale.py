@@ -20,6 +20,7 @@ it; the command writes it into the model's metadata (``monopair.depth_adaptation
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
@@ -50,6 +51,16 @@ class GroundPrior:
 
     height: float
     slope: float = 0.0
+
+    def __post_init__(self) -> None:
+        # y_c - k z > MIN_CENTRE_Y - |k| z_max > 0 for every car read: a positive factor
+        max_slope = MIN_CENTRE_Y / DEPTH_RANGE[1]
+        if not (np.isfinite(self.height) and self.height > MIN_CENTRE_Y):
+            raise ValueError(f"camera height must be above {MIN_CENTRE_Y} m, got {self.height}")
+        if not (np.isfinite(self.slope) and abs(self.slope) < max_slope):
+            raise ValueError(
+                f"ground slope must be within +-{max_slope:g} (dy/dz), got {self.slope}"
+            )
 
 
 KITTI_GROUND = GroundPrior(height=1.639, slope=0.0029)
@@ -137,6 +148,8 @@ def _summary(name: str, found: DepthScaleEstimate) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    if importlib.util.find_spec("onnx") is None:  # needed at the end, to write the metadata
+        raise ValueError("adapt-depth writes the model's metadata with onnx: pip install onnx")
     model = Path(args.model)
     detector = Detector(model)
     prior = GroundPrior(

@@ -19,7 +19,13 @@ from numpy.typing import NDArray
 from kitti.io import KittiObject
 from models.decode import DecodeConfig, decode
 from models.preprocess import letterbox_affine, to_network_input
-from models.runtime import DEFAULT_MODEL, ModelError, OnnxModel, RuntimeOptions
+from models.runtime import (
+    DEFAULT_MODEL,
+    DEPTH_SCALE_RANGE,
+    ModelError,
+    OnnxModel,
+    RuntimeOptions,
+)
 from models.types import Calibration, Detections, PairConstraints
 from solver.problem import Weighting
 from solver.refine import RefineOptions, RefineSummary, refine
@@ -42,6 +48,11 @@ class PipelineOptions:
     # depth (and sigma_z) x this (DecodeConfig.depth_scale); None: the model's, measured for
     # real photographs (ModelInfo.depth_scale). Rendered frames are measured at 1, their own.
     depth_scale: float | None = None
+
+    def __post_init__(self) -> None:
+        low, high = DEPTH_SCALE_RANGE
+        if self.depth_scale is not None and not low <= self.depth_scale <= high:
+            raise ValueError(f"depth_scale must be in [{low}, {high}], got {self.depth_scale}")
 
 
 # The depth scale renderings are measured at: the network reads the kind of frames it was

@@ -2,11 +2,20 @@
 # From a training checkpoint to the committed default model, measured (the model card's
 # numbers): export, calibrate the sigmas and decide the refinement default, int8, the int8
 # file's own refinement default, its depth scale for photographs, accuracy.
-#   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 [REAL_DEV_ROOT [RAW_DRIVE]]
-# RAW_DRIVE: unlabelled real frames with calib.txt (../shared/kitti_raw/2011_09_26_drive_0052)
+#   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 REAL_DEV_ROOT RAW_DRIVE
+# REAL_DEV_ROOT: labelled real frames reported beside rendered val ("" for none); RAW_DRIVE:
+# unlabelled real frames with calib.txt (../shared/kitti_raw/2011_09_26_drive_0052) for the
+# depth scale, required unless NO_DEPTH_SCALE=1 (the served file would then read photographs'
+# depths ~9% too far: real BEV@0.5 7.22 -> 0.13, model card "Depth scale")
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ckpt=$1 data=$2 real=${3:-} raw=${4:-}
+if [ -z "$raw" ] && [ "${NO_DEPTH_SCALE:-0}" != 1 ]; then
+    echo "build_model.sh: RAW_DRIVE (4th argument) missing: the served file needs its depth" \
+        "scale for photographs (e.g. ../shared/kitti_raw/2011_09_26_drive_0052);" \
+        "NO_DEPTH_SCALE=1 builds without one" >&2
+    exit 2
+fi
 fp32=models/weights/monopair_lite.onnx
 int8=models/weights/monopair_lite_int8.onnx
 py=.venv/bin/python

@@ -7,12 +7,17 @@
 # `bash scripts/build_model.sh device.pt ...` calibrates, quantises and measures it), log.csv.
 #   here:  bash scripts/device_pack.sh
 #   there: device run, carry [".carry"], timeout_s 600: bash scripts/device_train.sh
+# The whole script keeps to DEADLINE_S seconds (default 540, inside the call's 600): training
+# gets what rendering left, less EXPORT_S (loading, export), as its max_minutes when that is
+# below the config's, and a hard stop before the deadline keeps the last epoch's checkpoint
+# for the export. Its output is also in $OUT/device_train.log, which comes back on a timeout.
 # CONFIG, EPOCHS, LIMIT (frames per rendering), WORKERS, PY, WORK (renderings; the config's
 # more_data names WORK/v2) and RUN (the training run) override the defaults (the test runs it
 # on CPU with the smoke config).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${PY:-python3} out=${OUT:-runs/device_out} carry=${CARRY:-.carry}
+deadline=${DEADLINE_S:-540} reserve=${EXPORT_S:-90}
 init=() config=configs/effnet_lite0_gpu.json
 if [ -f "$carry/init.pt" ]; then init=(--init-from "$carry/init.pt") config=configs/effnet_lite0_gpu_finetune.json; fi
 config=${CONFIG:-$config} workers=${WORKERS:-$(nproc)}
@@ -21,6 +26,7 @@ limit=() frames=()
 if [ -n "${LIMIT:-}" ]; then limit=(--limit "$LIMIT") frames=(--max-frames "$LIMIT"); fi
 epochs=(); if [ -n "${EPOCHS:-}" ]; then epochs=(--epochs "$EPOCHS"); fi
 mkdir -p "$out" "$work"
+exec > >(tee "$out/device_train.log") 2>&1
 export PYTHONUNBUFFERED=1
 if compgen -G "$carry/wheels/*.whl" > /dev/null; then
     $py -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -37,9 +43,22 @@ $py -m monopair synth "$work/v3" --layouts "$layouts" --style detailed --seed 40
 $py -m monopair synth "$work/v2" --layouts "$layouts" --style textured --seed 41 \
     --split train --workers "$workers" "${limit[@]}"
 date
-echo "training $config${init[*]:+ from ${init[1]}}"
-$py -m monopair train --config "$config" --data "$work/v3" --out "$run" \
-    "${epochs[@]}" "${frames[@]}" "${init[@]}"
+left=$((deadline - SECONDS - reserve))
+if [ "$left" -lt 30 ]; then
+    echo "device_train.sh: ${SECONDS} s gone of DEADLINE_S=$deadline, ${left} s left to train" >&2
+    exit 1
+fi
+minutes=$($py -c 'import json, sys; c = json.load(open(sys.argv[1])).get("max_minutes")
+print(round(min(c or 1e9, int(sys.argv[2]) / 60), 2))' "$config" "$left")
+echo "training $config${init[*]:+ from ${init[1]}} for at most $minutes min"
+status=0
+timeout --signal=TERM $((deadline - SECONDS - reserve / 2)) \
+    $py -m monopair train --config "$config" --data "$work/v3" --out "$run" \
+    --max-minutes "$minutes" "${epochs[@]}" "${frames[@]}" "${init[@]}" || status=$?
+if [ "$status" -ne 0 ]; then
+    if [ "$status" -ne 124 ] || [ ! -f "$run/last.pt" ]; then exit "$status"; fi
+    echo "device_train.sh: training stopped at the deadline; exporting its last epoch" >&2
+fi
 date
 $py -m monopair export "$run/last.pt" "$out/device.onnx" --flip-test
 $py - "$run/last.pt" "$out/device.pt" <<'EOF_SLIM'

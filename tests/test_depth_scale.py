@@ -58,6 +58,18 @@ def test_car_bottoms_tell_how_far_off_the_depths_are():
     assert np.median(flat) < 1.0  # a flat road under a sloping one reads the far cars as too far
 
 
+def test_a_road_or_a_depth_scale_that_cannot_be_read_is_refused():
+    from monopair.pipeline import PipelineOptions
+
+    with pytest.raises(ValueError, match="ground slope must be within"):
+        GroundPrior(1.639, 0.05)  # the road would rise above the cars it reads at 40 m
+    with pytest.raises(ValueError, match="camera height must be above"):
+        GroundPrior(0.0)
+    with pytest.raises(ValueError, match=r"depth_scale must be in \[0.5, 2.0\], got 0.0"):
+        PipelineOptions(depth_scale=0.0)  # would drop every detection at the near plane
+    assert PipelineOptions(depth_scale=0.92).depth_scale == 0.92
+
+
 def test_the_estimate_needs_enough_cars_and_brackets_its_median():
     ratios = np.random.default_rng(1).normal(0.95, 0.05, 200)
     found = estimate(ratios, frames=20)

@@ -76,11 +76,16 @@ def test_device_pack_and_train_scripts_run_end_to_end_on_cpu(tmp_path):
         "PY": sys.executable, "CARRY": str(carry), "CONFIG": str(tmp_path / "gpu.json"),
         "WORK": str(work), "RUN": str(run), "OUT": str(out), "LIMIT": "6", "EPOCHS": "1",
         "WORKERS": "1", "PYTHONPATH": _without_service_packages(tmp_path / "device_site"),
+        "DEADLINE_S": "300",
     }  # fmt: skip
     subprocess.run(["bash", "scripts/device_train.sh"], cwd=REPO, env=env, check=True, timeout=600)
     assert sorted(p.name for p in out.iterdir()) == [
-        "config.json", "device.onnx", "device.pt", "log.csv"
+        "config.json", "device.onnx", "device.pt", "device_train.log", "log.csv"
     ]  # fmt: skip
+    # the deadline left under 5 minutes after rendering: training got that, not the config's 5
+    budget = json.loads((out / "config.json").read_text())["max_minutes"]
+    assert 2.0 < budget < 3.5
+    assert f"for at most {budget} min" in (out / "device_train.log").read_text()
     assert OnnxModel(out / "device.onnx").info.flip_test
     net, state = load_network(out / "device.pt")  # what build_model.sh exports again
     assert "optimizer" not in state
@@ -104,5 +109,12 @@ def test_device_pack_and_train_scripts_run_end_to_end_on_cpu(tmp_path):
         check=True, timeout=600, capture_output=True, text=True,
     )  # fmt: skip
     assert f"from {carry / 'init.pt'}" in result.stdout
+    with pytest.raises(subprocess.CalledProcessError) as late:  # no time left: a clear stop
+        subprocess.run(
+            ["bash", "scripts/device_train.sh"], cwd=REPO, check=True, timeout=600,
+            env=env | {"RUN": str(tmp_path / "run3"), "DEADLINE_S": "60"}, capture_output=True,
+            text=True,
+        )  # fmt: skip
+    assert "s left to train" in late.value.stdout and not (tmp_path / "run3").exists()
     _, tuned = load_network(out / "device.pt")
     assert tuned["data"]["init_from"] == str(carry / "init.pt")
