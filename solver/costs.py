@@ -66,21 +66,23 @@ def pair_jacobian(P: FloatArray, A: FloatArray, g: PairGeometry) -> FloatArray:
 
     gamma depends on the variables: with h = dR/dgamma d = (-q_z, 0, q_x) and dgamma/dp =
     (p_z, 0, -p_x) / rho^2 = e / rho, e = (cos, 0, -sin), dq/dc = t R + h e^T / (2 rho)
-    (t = +1 for c_i, -1 for c_j: rows of _END_SIGN). Then dr/ds = -sgn(q) (t R B +
-    h (e^T B) / (2 rho)) with B = dc/ds (eq. 2, ``backprojection_jacobian``); d|q|/dq =
-    sgn(q), 0 at the kink q = 0. Both ends in one (2, M) pass: small arrays, so the cost is
-    the number of numpy calls.
+    (t = +1 for c_i, -1 for c_j: rows of _END_SIGN). With B = dc/ds (eq. 2,
+    ``backprojection_jacobian``), its rows B_x, B_y, B_z, and E = cos B_x - sin B_z = e^T B
+    (also row x of R B), F = sin B_x + cos B_z (row z of R B), that is dq/ds = (t E - q_z E /
+    (2 rho), t B_y, t F + q_x E / (2 rho)), and dr/ds = -sgn(q) dq/ds; d|q|/dq = sgn(q), 0 at
+    the kink q = 0. Both ends in one (2, M) pass: small arrays, so the cost is the number of
+    numpy calls.
     """
-    q, cos, sin = g.q, g.cos, g.sin
     B = backprojection_jacobian(P, A, g.ends, g.w)  # (2, M, 3 xyz, 3 uvz)
-    M = q.shape[0]
-    R = np.zeros((M, 3, 3))
-    R[:, 0, 0], R[:, 0, 2], R[:, 1, 1], R[:, 2, 0], R[:, 2, 2] = cos, -sin, 1.0, sin, cos
-    e_B = (cos[:, None] * B[:, :, 0] - sin[:, None] * B[:, :, 2]) * (0.5 / g.rho)[:, None]
-    J = (R @ B) * _END_SIGN[:, :, None, None]
-    J[:, :, 0] -= q[:, 2, None] * e_B
-    J[:, :, 2] += q[:, 0, None] * e_B
-    J *= -np.sign(q)[:, :, None]
+    cos, sin = g.cos[:, None], g.sin[:, None]
+    E = cos * B[..., 0, :] - sin * B[..., 2, :]
+    half_rho = (0.5 / g.rho)[:, None]
+    t = _END_SIGN[:, :, None]
+    J = np.empty_like(B)
+    J[..., 0, :] = (t - g.q[:, 2, None] * half_rho) * E
+    J[..., 1, :] = t * B[..., 1, :]
+    J[..., 2, :] = t * (sin * B[..., 0, :] + cos * B[..., 2, :]) + (g.q[:, 0, None] * half_rho) * E
+    J *= -np.sign(g.q)[:, :, None]
     return J
 
 
@@ -113,14 +115,14 @@ class CauchyCorrector:
     sqrt_rho1: FloatArray  # (M,) sqrt(rho'(s))
     beta: FloatArray  # (M,) sqrt(rho') alpha / s
 
-    def jacobian(self, J: FloatArray) -> FloatArray:
-        """The corrected Jacobian sqrt(rho') (I - alpha r^ r^T) J_e of every edge, (3M, n)."""
-        M = self.re.shape[0]
-        Je = J.reshape(M, 3, -1)
-        rJ = np.einsum("ia,iak->ik", self.re, Je)
-        Jt = self.sqrt_rho1[:, None, None] * Je
-        Jt -= self.beta[:, None, None] * self.re[:, :, None] * rJ[:, None, :]
-        return Jt.reshape(3 * M, -1)
+    def jacobian(self, blocks: FloatArray) -> FloatArray:
+        """The corrected Jacobian sqrt(rho') (I - alpha r^ r^T) J_e of every edge, given and
+        returned as its (..., M, 3, n) blocks (the correction acts on each edge's 3 rows, so
+        block by block of columns)."""
+        rJ = np.einsum("ma,...mak->...mk", self.re, blocks)
+        corrected = self.sqrt_rho1[:, None, None] * blocks
+        corrected -= self.beta[:, None, None] * self.re[:, :, None] * rJ[..., None, :]
+        return corrected
 
 
 def cauchy_edges(r: FloatArray, c2: FloatArray) -> tuple[FloatArray, CauchyCorrector]:
@@ -215,6 +217,11 @@ class PairDistanceCost(pyceres.CostFunction):
 
     def weighted(self, x: FloatArray, jacobian: bool) -> tuple[FloatArray, FloatArray | None]:
         """Weighted residuals (3M,) and their dense Jacobian (3M, 3V) at stacked vertices x."""
+        point = self._evaluate(x)
+        return point.residuals, self._dense_jacobian(point) if jacobian else None
+
+    def _evaluate(self, x: FloatArray) -> _Point:
+        """The evaluation at stacked vertices x (V, 3)."""
         # Ceres evaluates the residuals at a trial step, then, once it accepts the step, the
         # Jacobian at the same point: that point's evaluation is kept for the second call
         key = x.tobytes()
@@ -226,14 +233,20 @@ class PairDistanceCost(pyceres.CostFunction):
             if self.cauchy_c2 is not None:
                 rw, corrector = cauchy_edges(rw, self.cauchy_c2)
             point = self._point = _Point(key, geometry, rw, corrector)
-        if not jacobian:
-            return point.residuals, None
+        return point
+
+    def _dense_jacobian(self, point: _Point) -> FloatArray:
+        """The (3M, 3V) Jacobian at ``point``, zeros outside the edges' blocks."""
         J = np.zeros(self._jacobian_shape)
+        J.reshape(-1)[self._scatter] = self._jacobian_blocks(point).reshape(-1)
+        return J
+
+    def _jacobian_blocks(self, point: _Point) -> FloatArray:
+        """The weighted, loss-corrected (2, M, 3, 3) blocks dr_e/ds_i, dr_e/ds_j at ``point``."""
         blocks = self._block_weight * pair_jacobian(self.P, self.A, point.geometry)
-        J.reshape(-1)[self._scatter] = blocks.reshape(-1)
         if point.corrector is not None:
-            J = point.corrector.jacobian(J)
-        return point.residuals, J
+            blocks = point.corrector.jacobian(blocks)
+        return blocks
 
     def Evaluate(  # noqa: N802 (the pyceres override name)
         self,
@@ -242,15 +255,21 @@ class PairDistanceCost(pyceres.CostFunction):
         jacobians: list[FloatArray | None] | None,
     ) -> bool:
         x = parameters[0] if len(parameters) == 1 else np.concatenate(parameters)
-        want = jacobians is not None and any(j is not None for j in jacobians)
-        r, J = self.weighted(x.reshape(-1, 3), want)
-        if not np.isfinite(r).all():
+        point = self._evaluate(x.reshape(-1, 3))
+        if not np.isfinite(point.residuals).all():
             return False
-        residuals[:] = r
-        if jacobians is not None and J is not None:
-            for b, out in enumerate(jacobians):
-                if out is not None:
-                    out[:] = J[:, self._cols[b] : self._cols[b + 1]].ravel()
+        residuals[:] = point.residuals
+        if jacobians is None or all(out is None for out in jacobians):
+            return True
+        if len(jacobians) == 1 and (out := jacobians[0]) is not None:
+            # one stacked block: its row-major (3M, 3V) Jacobian, written in place
+            out.fill(0.0)
+            out[self._scatter] = self._jacobian_blocks(point).reshape(-1)
+            return True
+        J = self._dense_jacobian(point)
+        for b, block_out in enumerate(jacobians):
+            if block_out is not None:
+                block_out[:] = J[:, self._cols[b] : self._cols[b + 1]].ravel()
         return True
 
 
