@@ -25,9 +25,12 @@ import cv2
 
 from models.dataset import image_files
 
-for path in image_files(Path(sys.argv[1])):
-    image = cv2.imread(str(path))
-    cv2.imwrite(str(Path(sys.argv[2]) / f"{path.stem}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+source, dest = Path(sys.argv[1]), Path(sys.argv[2])
+for path in image_files(source):  # the drive's own folders kept: cameras cannot collide
+    target = (dest / path.relative_to(source)).with_suffix(".jpg")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(target), cv2.imread(str(path)), [cv2.IMWRITE_JPEG_QUALITY, 92]):
+        raise SystemExit(f"device_pack.sh: cannot write {target}")
 EOF_JPEG
 if [ "${WHEELS:-1}" != 0 ]; then
   $py -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
@@ -46,8 +49,9 @@ torch.save(state, sys.argv[2])
 EOF_INIT
 fi
 # what travels to the device: the working tree (tracked and untracked, not ignored) and the carry
-tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 -r du -cb \
-    | awk '$2 == "total" {n += $1} END {print n + 0}')
+tree=$(git ls-files -z --cached --others --exclude-standard | $py -c 'import os, sys
+names = sys.stdin.buffer.read().split(b"\0")
+print(sum(os.path.getsize(n) for n in names if n and os.path.isfile(n)))')  # deleted: not sent
 carried=$(du -sb "$dest" | cut -f1)
 total=$(( (tree + carried) / 1048576 ))
 echo "$dest: $(( carried / 1048576 )) MiB; with the working tree $total MiB travel (limit 64)"

@@ -11,9 +11,9 @@
 # gets what rendering left, less EXPORT_S (loading, export), as its max_minutes when that is
 # below the config's, and a hard stop before the deadline keeps the last epoch's checkpoint
 # for the export. Its output is also in $OUT/device_train.log, which comes back on a timeout.
-# CONFIG, EPOCHS, LIMIT (frames per rendering), WORKERS, PY, WORK (renderings; the config's
-# more_data names WORK/v2) and RUN (the training run) override the defaults (the test runs it
-# on CPU with the smoke config).
+# CONFIG, EPOCHS, LIMIT (frames per rendering), WORKERS, PY, WORK (renderings: the config's
+# more_data is trained as WORK/v2, its real_frames as CARRY/raw), CARRY and RUN (the training
+# run) override the defaults (the test runs it on CPU with the smoke config).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${PY:-python3} out=${OUT:-runs/device_out} carry=${CARRY:-.carry}
@@ -48,12 +48,29 @@ if [ "$left" -lt 30 ]; then
     echo "device_train.sh: ${SECONDS} s gone of DEADLINE_S=$deadline, ${left} s left to train" >&2
     exit 1
 fi
-minutes=$($py -c 'import json, sys; c = json.load(open(sys.argv[1])).get("max_minutes")
-print(round(min(c or 1e9, int(sys.argv[2]) / 60), 2))' "$config" "$left")
+# the config as trained: its more_data and real_frames (the repo's default folders) become
+# this run's v2 rendering and $carry/raw; prints the training budget in minutes
+resolved="$work/train_config.json"
+minutes=$($py - "$config" "$resolved" "$work/v2" "$carry/raw" "$left" <<'EOF_CONFIG'
+import json
+import sys
+
+source, target, rendered, real, left = sys.argv[1:]
+with open(source) as f:
+    config = json.load(f)
+if config.get("more_data"):
+    config["more_data"] = [rendered]
+if config.get("real_frames"):
+    config["real_frames"] = real
+with open(target, "w") as f:
+    json.dump(config, f, indent=2)
+print(round(min(config.get("max_minutes") or 1e9, int(left) / 60), 2))
+EOF_CONFIG
+)
 echo "training $config${init[*]:+ from ${init[1]}} for at most $minutes min"
 status=0
 timeout --signal=TERM $((deadline - SECONDS - reserve / 2)) \
-    $py -m monopair train --config "$config" --data "$work/v3" --out "$run" \
+    $py -m monopair train --config "$resolved" --data "$work/v3" --out "$run" \
     --max-minutes "$minutes" "${epochs[@]}" "${frames[@]}" "${init[@]}" || status=$?
 if [ "$status" -ne 0 ]; then
     if [ "$status" -ne 124 ] || [ ! -f "$run/last.pt" ]; then exit "$status"; fi

@@ -54,22 +54,25 @@ def test_device_pack_and_train_scripts_run_end_to_end_on_cpu(tmp_path):
     layouts = _layouts(tmp_path)
     raw = tmp_path / "raw"
     raw.mkdir()
-    for name in ("000000", "000001"):  # stand-ins for the unlabelled drive
-        shutil.copy(layouts / "training" / "image_2" / f"{name}.png", raw / f"{name}.png")
+    # stand-ins for the unlabelled drive, one under a camera folder with the same file name
+    (raw / "image_03").mkdir()
+    for name, target in (("000000", "000000.png"), ("000001", "image_03/000000.png")):
+        shutil.copy(layouts / "training" / "image_2" / f"{name}.png", raw / target)
     shutil.copy(layouts / "training" / "calib" / "000000.txt", raw / "calib.txt")
     carry = tmp_path / "carry"
     env = os.environ | {"PY": sys.executable, "DEST": str(carry), "WHEELS": "0"}
     pack = ["bash", "scripts/device_pack.sh", str(layouts), str(raw)]
     subprocess.run(pack, cwd=REPO, env=env, check=True, timeout=300)
-    assert sorted(p.name for p in (carry / "raw").iterdir()) == [
-        "000000.jpg", "000001.jpg", "calib.txt"
+    assert sorted(str(p.relative_to(carry / "raw")) for p in (carry / "raw").rglob("*.*")) == [
+        "000000.jpg", "calib.txt", "image_03/000000.jpg"
     ]  # fmt: skip
     work, run, out = tmp_path / "work", tmp_path / "run", tmp_path / "out"
     smoke = json.loads((REPO / "configs" / "smoke.json").read_text())
+    # the GPU configs' folders: device_train.sh trains them as WORK/v2 and CARRY/raw
     config = smoke | {
-        "more_data": [str(work / "v2")],
+        "more_data": ["data/device/v2"],
         "max_minutes": 5.0,
-        "real_frames": str(carry / "raw"),
+        "real_frames": ".carry/raw",
     }
     (tmp_path / "gpu.json").write_text(json.dumps(config))
     env = os.environ | {
@@ -90,7 +93,8 @@ def test_device_pack_and_train_scripts_run_end_to_end_on_cpu(tmp_path):
     net, state = load_network(out / "device.pt")  # what build_model.sh exports again
     assert "optimizer" not in state
     assert state["data"]["more_data"] == [{"root": str(work / "v2"), "frames": 6}]
-    assert state["data"]["frames"] == 6 and state["data"]["real_frames"]["frames"] == 2
+    assert state["data"]["frames"] == 6
+    assert state["data"]["real_frames"] == {"folder": str(carry / "raw"), "frames": 2}
     assert len(list(csv.DictReader((out / "log.csv").open()))) > 0
 
     # INIT: the pack carries a checkpoint (no optimizer) and the next run fine-tunes it
