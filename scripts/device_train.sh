@@ -78,14 +78,8 @@ if [ "$status" -ne 0 ]; then
 fi
 date
 $py -m monopair export "$run/last.pt" "$out/device.onnx" --flip-test
-$py - "$run/last.pt" "$out/device.pt" <<'EOF_SLIM'
-import sys
-
-import torch
-
-state = torch.load(sys.argv[1], map_location="cpu", weights_only=False)
-state.pop("optimizer")  # the files that come back are at most 16 MiB each
-torch.save(state, sys.argv[2])
-EOF_SLIM
+# the files that come back are at most 16 MiB each: the weights without the optimizer
+$py -c 'import sys; from models.train import save_weights_only; save_weights_only(*sys.argv[1:])' \
+    "$run/last.pt" "$out/device.pt"
 cp "$run/log.csv" "$run/config.json" "$out/"
 ls -la "$out"
