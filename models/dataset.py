@@ -259,9 +259,7 @@ def make_sample(
             tx, ty = rng.uniform(-augment.shift_range, augment.shift_range, 2)
             A = geometry.affine_matrix(s, s, 0.5 * W * (1 - s) + tx * W, 0.5 * H * (1 - s) + ty * H)
             image = warp_image(image, A, (W, H))
-            boxes = geometry.apply_affine_boxes(A, objects.bbox)
-            boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, W - 1)
-            boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, H - 1)
+            boxes = geometry.clip_boxes(geometry.apply_affine_boxes(A, objects.bbox), (W, H))
             objects = replace(objects, bbox=boxes)
             dontcare, P, with_3d = geometry.apply_affine_boxes(A, dontcare), A @ P, False
     targets = encode(objects, P, layout, with_3d=with_3d, ignore_boxes=dontcare)

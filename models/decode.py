@@ -85,7 +85,9 @@ class DecodeConfig:
     # threshold were measured on renderings, at 1): the network's depth bias on the images'
     # domain, measured without labels from the camera height (``monopair adapt-depth``: below
     # 1 on real photographs, 1 on renderings). Objects move along their rays; the pair
-    # distances are kept as read.
+    # distances are kept as read. The 2D boxes' width and height / this, about their centres,
+    # after the NMS: a domain whose objects the network reads too far is one it sees too
+    # small, by the same factor (``docs/pipeline.md``, "Real photographs").
     depth_scale: float = 1.0
     # Class-wise 2D NMS: of two boxes of one class overlapping by more than this IoU only the
     # higher-scored is kept (None: the 3x3 peak rule alone, the paper's). Measured per model
@@ -170,10 +172,7 @@ def decode(
     center_2d_feat = keypoint + off2d
     c2d = center_2d_feat * d
     corners = np.concatenate([c2d - 0.5 * size * d, c2d + 0.5 * size * d], axis=1)
-    bbox = geometry.apply_affine_boxes(inverse, corners)
-    width, height = image_size
-    bbox[:, [0, 2]] = np.clip(bbox[:, [0, 2]], 0, width - 1)
-    bbox[:, [1, 3]] = np.clip(bbox[:, [1, 3]], 0, height - 1)
+    bbox = geometry.clip_boxes(geometry.apply_affine_boxes(inverse, corners), image_size)
     center_uv = geometry.apply_affine(inverse, (keypoint + off3d) * d)
     if config.focal_correction and config.training_focal > 0:
         depth = depth * (calib.fx * scale) / config.training_focal
@@ -187,6 +186,10 @@ def decode(
     if config.nms_iou is not None:
         sel = sel[suppress_duplicates(bbox[sel], cls[sel], scores[sel], config.nms_iou)]
     sel = sel[: config.max_detections]
+    if config.depth_scale != 1.0:  # after the NMS, which renderings measured on boxes as read
+        half = 0.5 * size[sel] * d / config.depth_scale
+        wide = np.concatenate([c2d[sel] - half, c2d[sel] + half], axis=1)
+        bbox[sel] = geometry.clip_boxes(geometry.apply_affine_boxes(inverse, wide), image_size)
 
     center = geometry.backproject(calib.P, center_uv[sel, 0], center_uv[sel, 1], depth[sel])
     alpha = decode_orientation(rot[sel])

@@ -130,11 +130,17 @@ def projected_box_2d(
     raw[~valid.any(axis=1)] = np.nan
     if image_size is None:
         return raw, raw.copy()
+    return clip_boxes(raw, image_size), raw
+
+
+def clip_boxes(boxes: ArrayLike, image_size: tuple[float, float]) -> FloatArray:
+    """(N, 4: x1 y1 x2 y2) boxes clipped to KITTI's pixel extent [0, w - 1] x [0, h - 1] of an
+    image ``image_size`` = (w, h) (a copy)."""
     width, height = image_size
-    clipped = raw.copy()
-    clipped[:, [0, 2]] = np.clip(raw[:, [0, 2]], 0.0, width - 1.0)
-    clipped[:, [1, 3]] = np.clip(raw[:, [1, 3]], 0.0, height - 1.0)
-    return clipped, raw
+    out = np.array(boxes, dtype=np.float64)
+    out[:, [0, 2]] = np.clip(out[:, [0, 2]], 0.0, width - 1.0)
+    out[:, [1, 3]] = np.clip(out[:, [1, 3]], 0.0, height - 1.0)
+    return out
 
 
 def rotation_gamma(gamma: ArrayLike) -> FloatArray:

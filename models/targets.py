@@ -131,9 +131,7 @@ def encode(
         "pair_mask": np.zeros(MAX_PAIRS, np.float32),
         "pair_distance": np.zeros((MAX_PAIRS, 3), np.float32),
     }
-    box = objects.bbox.astype(np.float64) / d
-    box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, W - 1)
-    box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, H - 1)
+    box = geometry.clip_boxes(objects.bbox.astype(np.float64) / d, (W, H))
     bw, bh = box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]
     center_2d = np.stack([box[:, 0] + box[:, 2], box[:, 1] + box[:, 3]], axis=1) / 2
     keypoint = np.floor(center_2d).astype(np.int64)

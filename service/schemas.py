@@ -80,8 +80,9 @@ class OptionFields(_Strict):
         default=None,
         ge=DEPTH_SCALE_RANGE[0],
         le=DEPTH_SCALE_RANGE[1],
-        description="multiply depth and sigma_z by this; unset: the model's, measured for real "
-        "photographs from the camera height (GET /v1/model: depth_scale); 1 for renderings",
+        description="multiply depth and sigma_z by this, and divide the 2D boxes' size by it "
+        "about their centres; unset: the model's, measured for real photographs from the camera "
+        "height (GET /v1/model: depth_scale); 1 for renderings",
     )
 
     def to_options(self) -> PipelineOptions:
