@@ -156,7 +156,8 @@ def _detect(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--depth-scale", type=float, default=None,
-        help="depth x this (default: the model's, for real photographs; 1 for renderings)",
+        help="depth x this, 2D box size / this (default: the model's, for real photographs; "
+        "1 for renderings)",
     )  # fmt: skip
     p.add_argument(
         "--render", default=None, help="also write drawings (3D boxes + bird's-eye view) here"
