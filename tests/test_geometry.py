@@ -122,3 +122,10 @@ def test_real_labels_project_to_their_2d_boxes(kitti_root):
     assert len(err) > 300
     assert np.median(err) < 1.5
     assert np.quantile(err, 0.9) < 6.0
+
+
+def test_clip_boxes_keeps_boxes_to_the_pixel_extent_and_leaves_the_input():
+    boxes = np.array([[-5.0, -1.0, 1300.0, 400.0], [10.0, 20.0, 30.0, 40.0]])
+    clipped = g.clip_boxes(boxes, (1242, 375))
+    assert clipped.tolist() == [[0.0, 0.0, 1241.0, 374.0], [10.0, 20.0, 30.0, 40.0]]
+    assert boxes[0, 0] == -5.0  # a copy
