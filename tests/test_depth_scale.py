@@ -110,12 +110,12 @@ def test_the_models_depth_scale_moves_detections_along_their_rays(tmp_path):
     # the 2D boxes widen by 1 / 0.9 about their centres (where the image does not clip them)
     for same in ("score", "center_uv", "dims", "alpha"):
         assert getattr(scaled, same) == pytest.approx(getattr(plain, same))
-    centre = lambda b: 0.5 * (b[:, :2] + b[:, 2:])  # noqa: E731
-    size = lambda b: b[:, 2:] - b[:, :2]  # noqa: E731
+    box_centre = lambda b: 0.5 * (b[:, :2] + b[:, 2:])  # noqa: E731
+    box_size = lambda b: b[:, 2:] - b[:, :2]  # noqa: E731
     inside = np.all((plain.bbox > 60) & (plain.bbox < [1180, 310, 1180, 310]), axis=1)
     assert inside.sum() > 10
-    assert centre(scaled.bbox[inside]) == pytest.approx(centre(plain.bbox[inside]))
-    assert size(scaled.bbox[inside]) == pytest.approx(size(plain.bbox[inside]) / 0.9)
+    assert box_centre(scaled.bbox[inside]) == pytest.approx(box_centre(plain.bbox[inside]))
+    assert box_size(scaled.bbox[inside]) == pytest.approx(box_size(plain.bbox[inside]) / 0.9)
     assert np.all((scaled.bbox >= 0) & (scaled.bbox <= [1241, 374, 1241, 374]))  # clipped
     centre = geometry.backproject(
         P, plain.center_uv[:, 0], plain.center_uv[:, 1], 0.9 * plain.depth
