@@ -364,11 +364,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--pair-sigma-factor", type=float, nargs="+", default=[1.0], metavar="F",
         help="the solve's factor on sigma^k: one, or x y z (RefineOptions.pair_sigma_factor)",
     )  # fmt: skip
+    parser.add_argument(
+        "--tolerances", type=float, nargs=3, default=None, metavar=("FUNCTION", "GRADIENT", "PARAMETER"),
+        help="Ceres' stopping tolerances (default: RefineOptions', Ceres' own defaults)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     factor = args.pair_sigma_factor
+    tolerances = {}
+    if args.tolerances is not None:
+        names = ("function_tolerance", "gradient_tolerance", "parameter_tolerance")
+        tolerances = dict(zip(names, args.tolerances, strict=True))
     try:
         base = RefineOptions(
-            weighting=args.weighting, pair_sigma_factor=factor[0] if len(factor) == 1 else factor
+            weighting=args.weighting,
+            pair_sigma_factor=factor[0] if len(factor) == 1 else factor,
+            **tolerances,
         )
     except ValueError as exc:
         parser.error(str(exc))

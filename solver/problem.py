@@ -290,9 +290,9 @@ class SolveResult:
 
 def solver_options(
     max_iterations: int = 50,
-    function_tolerance: float = 1e-10,
-    gradient_tolerance: float = 1e-12,
-    parameter_tolerance: float = 1e-10,
+    function_tolerance: float = 1e-6,
+    gradient_tolerance: float = 1e-10,
+    parameter_tolerance: float = 1e-8,
     linear_solver: pyceres.LinearSolverType = pyceres.LinearSolverType.DENSE_NORMAL_CHOLESKY,
 ) -> pyceres.SolverOptions:
     """Levenberg-Marquardt, single-threaded and silent.

@@ -38,9 +38,11 @@ class RefineOptions:
 
     formulation: Formulation = Formulation.VECTORISED
     max_iterations: int = 50
-    function_tolerance: float = 1e-10
-    gradient_tolerance: float = 1e-12
-    parameter_tolerance: float = 1e-10
+    # Ceres' own defaults: on bench.solver's 10-object / 15-pair scenes they stop 2 of 8 LM
+    # iterations earlier than 1e-10 / 1e-12 / 1e-10 did, within 0.004 sigma_z of that optimum
+    function_tolerance: float = 1e-6
+    gradient_tolerance: float = 1e-10
+    parameter_tolerance: float = 1e-8
     min_depth: float = 0.1  # m, lower bound on every vertex z
     max_shift_m: float = 5.0
     max_shift_fraction: float = 0.5

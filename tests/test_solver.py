@@ -39,6 +39,8 @@ P2 = np.array(
 )
 CALIB = Calibration(P2)
 PLAIN = RefineOptions(gate_chi2=None, robust_scale=None)  # the paper's plain least squares
+# run to the optimum: the defaults stop where further steps no longer matter (see below)
+TIGHT = {"function_tolerance": 1e-12, "gradient_tolerance": 1e-14, "parameter_tolerance": 1e-12}
 
 
 def _numeric_jacobian(f, x, h=1e-6):
@@ -259,7 +261,7 @@ def test_exact_observations_stay_put():
 )
 def test_scipy_least_squares_reaches_the_same_optimum(seed, weighting):
     _, det, pairs = _scene(seed, n=10)
-    out, summary = refine(det, pairs, CALIB, replace(PLAIN, weighting=weighting))
+    out, summary = refine(det, pairs, CALIB, replace(PLAIN, weighting=weighting, **TIGHT))
     power = weighting.power
     paired = np.unique(np.concatenate([pairs.i, pairs.j]))
     assert paired.size == len(det)  # every car is in a pair here: x is all of them
@@ -288,6 +290,19 @@ def test_scipy_least_squares_reaches_the_same_optimum(seed, weighting):
 
 def _vertices(d):
     return np.concatenate([d.center_uv, d.depth[:, None]], axis=1).reshape(-1)
+
+
+@pytest.mark.parametrize("options", [RefineOptions(), PLAIN], ids=["default", "plain"])
+def test_default_tolerances_stop_at_a_negligible_fraction_of_sigma(options):
+    """Ceres' default tolerances stop early, but where the rest of the way is far below what
+    the network's own sigmas can tell apart."""
+    for seed in range(30, 36):
+        _, det, pairs = _scene(seed, n=10)
+        out, summary = refine(det, pairs, CALIB, options)
+        exact, _ = refine(det, pairs, CALIB, replace(options, **TIGHT))
+        assert summary.usable
+        assert np.all(np.abs(out.depth - exact.depth) < 0.01 * det.sigma_depth)
+        assert np.all(np.abs(out.center_uv - exact.center_uv) < 0.01 * det.sigma_uv[:, None])
 
 
 def test_formulations_agree():
