@@ -289,13 +289,14 @@ class SolveResult:
 
 
 def solver_options(
-    max_iterations: int = 50,
-    function_tolerance: float = 1e-6,
-    gradient_tolerance: float = 1e-10,
-    parameter_tolerance: float = 1e-8,
+    max_iterations: int,
+    function_tolerance: float,
+    gradient_tolerance: float,
+    parameter_tolerance: float,
     linear_solver: pyceres.LinearSolverType = pyceres.LinearSolverType.DENSE_NORMAL_CHOLESKY,
 ) -> pyceres.SolverOptions:
-    """Levenberg-Marquardt, single-threaded and silent.
+    """Levenberg-Marquardt, single-threaded and silent, stopping as given (``RefineOptions``
+    holds the defaults).
 
     With bounds, Ceres follows each trust-region step with a projected line search that
     evaluates the Jacobian a second time per iteration; the z >= min_depth bound is almost
