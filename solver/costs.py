@@ -12,6 +12,7 @@ The math lives in pure vectorised functions (``pair_residuals`` = ``pair_geometr
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -21,10 +22,46 @@ from numpy.typing import ArrayLike, NDArray
 
 from models.geometry import backprojection_matrix
 
-from .uncertainty import backprojection_jacobian
-
 FloatArray = NDArray[np.float64]
-_END_SIGN = np.array([[1.0], [-1.0]])  # t of dq/dc = t R + ... for the ends c_i, c_j
+_END_SIGN = np.array([1.0, -1.0]).reshape(2, 1, 1, 1)  # t of dq/dc = t R + ... for c_i, c_j
+_H_SIGN = np.array([-1.0, 0.0, 1.0])  # h = dR/dgamma d = (-q_z, 0, q_x) = q[::-1] * _H_SIGN
+# R(gamma) = cos R_cos + sin R_sin + R_y (rotation about the camera's y axis), stacked
+_ROTATION_BASIS = np.array(
+    [
+        [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+        [[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+        [[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]],
+    ]
+)
+
+
+@dataclass(frozen=True)
+class PairCamera:
+    """Eq. 2 of one camera in the forms the pair residuals use, computed once per problem
+    (``pair_camera``): c = (u w, v w, z, 1) A with w = P22 z + P23, and R(gamma) A_3^T
+    (A_3^T: columns A0, A1, A2 = dc/d(u w), dc/d(v w), dc/dz) as (cos, sin) @ ``rotated`` +
+    ``rotated_y``, flattened row-major."""
+
+    P22: float
+    P23: float
+    A: FloatArray  # (4, 3) ``models.geometry.backprojection_matrix(P)``
+    rotated: FloatArray  # (2, 9)
+    rotated_y: FloatArray  # (9,)
+
+
+def pair_camera(P: ArrayLike) -> PairCamera:
+    """``PairCamera`` of the full 3x4 P."""
+    P = np.asarray(P, dtype=np.float64)
+    A = backprojection_matrix(P)
+    rotated = (_ROTATION_BASIS @ A[:3].T).reshape(3, 9)
+    return PairCamera(float(P[2, 2]), float(P[2, 3]), A, rotated[:2], rotated[2])
+
+
+def centres(camera: PairCamera, s: FloatArray) -> FloatArray:
+    """3D centres (..., 3) of vertices s = (u, v, z) (..., 3): eq. 2 as c = (u w, v w, z, 1) A."""
+    scaled = s.copy()
+    scaled[..., :2] *= (s[..., 2] * camera.P22 + camera.P23)[..., None]
+    return scaled @ camera.A[:3] + camera.A[3]
 
 
 @dataclass(frozen=True)
@@ -32,62 +69,51 @@ class PairGeometry:
     """What the pair residuals and their Jacobian share at one point (``pair_geometry``)."""
 
     ends: FloatArray  # (2, M, 3) the vertices s_i, then s_j
-    w: FloatArray  # (2, M) P22 z + P23 of each end (eq. 2)
     q: FloatArray  # (M, 3) R(gamma_ij) (c_i - c_j)
-    rho: FloatArray  # (M,) |(p_x, p_z)| of the midpoint p
-    cos: FloatArray  # (M,) cos(gamma_ij) = p_z / rho
-    sin: FloatArray  # (M,) sin(gamma_ij) = p_x / rho
+    cos_sin: FloatArray  # (M, 2) cos(gamma_ij) = p_z / |p|, sin(gamma_ij) = p_x / |p|
+    inv_rho: FloatArray  # (M,) 1 / |(p_x, p_z)| for p = c_i + c_j, twice the midpoint
 
 
-def pair_geometry(P: FloatArray, A: FloatArray, ends: FloatArray) -> PairGeometry:
+def pair_geometry(camera: PairCamera, ends: FloatArray) -> PairGeometry:
     """k^v_ij = |q|, q = R(gamma_ij) d, d = c_i - c_j (eq. 3-4), gamma_ij = arctan(p_x / p_z)
-    of the midpoint p = (c_i + c_j) / 2, for ``ends`` (2, M, 3) = (s_i, s_j) and A =
-    ``backprojection_matrix(P)`` (eq. 2). For p_z < 0 this is gamma + pi, which flips q_x,
-    q_z and so leaves k unchanged."""
-    w = ends[..., 2] * P[2, 2] + P[2, 3]
-    features = np.empty(ends.shape[:2] + (4,))
-    features[..., :2] = ends[..., :2] * w[..., None]
-    features[..., 2] = ends[..., 2]
-    features[..., 3] = 1.0
-    c = features @ A  # eq. 2, (2, M, 3)
+    of the midpoint p = (c_i + c_j) / 2, for ``ends`` (2, M, 3) = (s_i, s_j). For p_z < 0
+    this is gamma + pi, which flips q_x, q_z and so leaves k unchanged. Small arrays: the
+    cost is the number of numpy calls."""
+    c = centres(camera, ends)  # eq. 2, (2, M, 3)
     d = c[0] - c[1]
-    p = c[0] + c[1]  # twice the midpoint: gamma and cos, sin are the same
-    rho = 0.5 * np.hypot(p[:, 0], p[:, 2])
-    cos, sin = (0.5 / rho) * p[:, 2], (0.5 / rho) * p[:, 0]
+    p = c[0] + c[1]  # twice the midpoint: gamma is the same
+    inv_rho = 1.0 / np.hypot(p[:, 0], p[:, 2])
+    cos_sin = p[:, ::-2] * inv_rho[:, None]  # (p_z, p_x) / |p|
+    cos, sin = cos_sin[:, 0], cos_sin[:, 1]
     q = np.empty_like(d)
     q[:, 0] = cos * d[:, 0] - sin * d[:, 2]
     q[:, 1] = d[:, 1]
     q[:, 2] = sin * d[:, 0] + cos * d[:, 2]
-    return PairGeometry(ends, w, q, rho, cos, sin)
+    return PairGeometry(ends, q, cos_sin, inv_rho)
 
 
-def pair_jacobian(P: FloatArray, A: FloatArray, g: PairGeometry) -> FloatArray:
+def pair_jacobian(camera: PairCamera, g: PairGeometry) -> FloatArray:
     """dr/ds_i, dr/ds_j stacked, (2, M, 3, 3), of r = k~^v - |q| (``pair_geometry``).
 
     gamma depends on the variables: with h = dR/dgamma d = (-q_z, 0, q_x) and dgamma/dp =
-    (p_z, 0, -p_x) / rho^2 = e / rho, e = (cos, 0, -sin), dq/dc = t R + h e^T / (2 rho)
-    (t = +1 for c_i, -1 for c_j: rows of _END_SIGN). With B = dc/ds (eq. 2,
-    ``backprojection_jacobian``), its rows B_x, B_y, B_z, and E = cos B_x - sin B_z = e^T B
-    (also row x of R B), F = sin B_x + cos B_z (row z of R B), that is dq/ds = (t E - q_z E /
-    (2 rho), t B_y, t F + q_x E / (2 rho)), and dr/ds = -sgn(q) dq/ds; d|q|/dq = sgn(q), 0 at
-    the kink q = 0. Both ends in one (2, M) pass: small arrays, so the cost is the number of
-    numpy calls.
+    (p_z, 0, -p_x) / |p|^2 = e / |p| for p = c_i + c_j, e = (cos, 0, -sin) the first row of
+    R, dq/dc = t R + h e^T / |p| (t = +1 for c_i, -1 for c_j: _END_SIGN). With B = dc/ds =
+    (w A0, w A1, P22 (u A0 + v A1) + A2) (eq. 2): dq/ds = t R B + h (R B)_x / |p|, and
+    dr/ds = -sgn(q) dq/ds; d|q|/dq = sgn(q), 0 at the kink q = 0. Both ends in one pass.
     """
-    B = backprojection_jacobian(P, A, g.ends, g.w)  # (2, M, 3 xyz, 3 uvz)
-    cos, sin = g.cos[:, None], g.sin[:, None]
-    E = cos * B[..., 0, :] - sin * B[..., 2, :]
-    half_rho = (0.5 / g.rho)[:, None]
-    t = _END_SIGN[:, :, None]
-    J = np.empty_like(B)
-    J[..., 0, :] = (t - g.q[:, 2, None] * half_rho) * E
-    J[..., 1, :] = t * B[..., 1, :]
-    J[..., 2, :] = t * (sin * B[..., 0, :] + cos * B[..., 2, :]) + (g.q[:, 0, None] * half_rho) * E
+    RA = (g.cos_sin @ camera.rotated + camera.rotated_y).reshape(-1, 3, 3)  # R A_3^T
+    RB = np.empty(g.ends.shape + (3,))  # (2, M, 3 xyz, 3 uvz)
+    w = g.ends[..., 2] * camera.P22 + camera.P23
+    RB[..., :2] = w[..., None, None] * RA[:, :, :2]
+    RB[..., 2] = (RA[:, :, :2] @ (camera.P22 * g.ends[..., :2, None]))[..., 0] + RA[:, :, 2]
+    h = g.q[:, ::-1] * (g.inv_rho[:, None] * _H_SIGN)  # h / |p|
+    J = _END_SIGN * RB + h[:, :, None] * RB[..., :1, :]
     J *= -np.sign(g.q)[:, :, None]
     return J
 
 
 def pair_residuals(
-    P: ArrayLike,
+    P: ArrayLike | PairCamera,
     s_i: ArrayLike,
     s_j: ArrayLike,
     distance: ArrayLike,
@@ -95,33 +121,38 @@ def pair_residuals(
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Raw pair residuals r = k~^v_ij - k^v_ij (M, 3) and dr/ds_i, dr/ds_j (M, 3, 3)
     (``pair_geometry``, ``pair_jacobian``)."""
-    P = np.asarray(P, dtype=np.float64)
-    A = backprojection_matrix(P)
+    camera = P if isinstance(P, PairCamera) else pair_camera(P)
     si = np.asarray(s_i, dtype=np.float64).reshape(-1, 3)
     ends = np.stack([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)])
-    g = pair_geometry(P, A, ends)
+    g = pair_geometry(camera, ends)
     r = np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(g.q)
     if not jacobian:
         return r, None, None
-    J = pair_jacobian(P, A, g)
+    J = pair_jacobian(camera, g)
     return r, J[0], J[1]
 
 
 @dataclass(frozen=True)
 class CauchyCorrector:
-    """What the per-edge Cauchy loss needs, at one point, to correct the Jacobian there."""
+    """What the per-edge Cauchy loss needs, at one point, to correct the Jacobian there
+    (``cauchy_edges``; computed only when a Jacobian is asked for at that point)."""
 
     re: FloatArray  # (M, 3) the edges' weighted residuals before the loss
-    sqrt_rho1: FloatArray  # (M,) sqrt(rho'(s))
-    beta: FloatArray  # (M,) sqrt(rho') alpha / s
+    x: FloatArray  # (M,) s / c^2, s = |r_e|^2
+    g: FloatArray  # (M,) sqrt(rho(s) / s)
+    c2: FloatArray  # (M,) c^2
 
     def jacobian(self, blocks: FloatArray) -> FloatArray:
         """The corrected Jacobian sqrt(rho') (I - alpha r^ r^T) J_e of every edge, given and
         returned as its (..., M, 3, n) blocks (the correction acts on each edge's 3 rows, so
         block by block of columns)."""
-        rJ = np.einsum("ma,...mak->...mk", self.re, blocks)
-        corrected = self.sqrt_rho1[:, None, None] * blocks
-        corrected -= self.beta[:, None, None] * self.re[:, :, None] * rJ[..., None, :]
+        sqrt_rho1 = 1.0 / np.sqrt(1.0 + self.x)
+        # sqrt(rho') alpha / s. As x -> 0, 1 - sqrt(rho') / g cancels to ~x / 4 with an error
+        # ~eps / x, which r_e r_e^T (|r_e|^2 <= x c^2) brings back to ~eps: no special case
+        coef = sqrt_rho1 * (1.0 - sqrt_rho1 / self.g) / (self.x * self.c2)
+        rJ = self.re[:, None, :] @ blocks  # (..., M, 1, n) r_e^T J_e
+        corrected = sqrt_rho1[:, None, None] * blocks
+        corrected -= (coef[:, None] * self.re)[:, :, None] * rJ
         return corrected
 
 
@@ -138,18 +169,13 @@ def cauchy_edges(r: FloatArray, c2: FloatArray) -> tuple[FloatArray, CauchyCorre
     derivative of g r_e would overstate that curvature by rho / (s rho'), about 2x at two
     sigmas, and shorten every Levenberg-Marquardt step.)
     """
-    M = c2.shape[0]
-    re = r.reshape(M, 3)
-    s = np.einsum("ij,ij->i", re, re)
-    x = np.maximum(s / c2, 1e-300)  # log1p(x) / x is exact down to x -> 0, only 0 / 0 is not
-    g = np.sqrt(np.log1p(x) / x)  # sqrt(rho(s) / s)
-    sqrt_rho1 = 1.0 / np.sqrt(1.0 + x)
-    # sqrt(rho') alpha / s; alpha -> x / 4 as x -> 0, where 1 - sqrt(rho') / g cancels
-    beta = sqrt_rho1 * np.where(x < 1e-8, 0.25, (1.0 - sqrt_rho1 / g) / x) / c2
-    return (g[:, None] * re).reshape(-1), CauchyCorrector(re, sqrt_rho1, beta)
+    re = r.reshape(-1, 3)
+    x = np.maximum(np.einsum("ij,ij->i", re, re) / c2, 1e-300)  # log1p(x) / x is exact
+    g = np.sqrt(np.log1p(x) / x)  # sqrt(rho(s) / s); down to x -> 0, only 0 / 0 is not
+    return (g[:, None] * re).reshape(-1), CauchyCorrector(re, x, g, c2)
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Point:
     """One point's evaluation: what its residuals and its Jacobian share."""
 
@@ -157,6 +183,7 @@ class _Point:
     geometry: PairGeometry
     residuals: FloatArray  # (3M,) weighted, after the loss
     corrector: CauchyCorrector | None
+    raw_jacobian: FloatArray | None = None  # (2, M, 3, 3) ``pair_jacobian``, once asked for
 
 
 class PairDistanceCost(pyceres.CostFunction):
@@ -172,7 +199,7 @@ class PairDistanceCost(pyceres.CostFunction):
 
     def __init__(
         self,
-        P: ArrayLike,
+        P: ArrayLike | PairCamera,
         edge_i: ArrayLike,
         edge_j: ArrayLike,
         distance: ArrayLike,
@@ -182,8 +209,7 @@ class PairDistanceCost(pyceres.CostFunction):
         weight_power: int = 1,
     ) -> None:
         super().__init__()
-        self.P = np.asarray(P, dtype=np.float64)
-        self.A = backprojection_matrix(self.P)
+        self.camera = P if isinstance(P, PairCamera) else pair_camera(P)
         self.edge_i = np.asarray(edge_i, dtype=np.int64).reshape(-1)
         self.edge_j = np.asarray(edge_j, dtype=np.int64).reshape(-1)
         self.distance = np.asarray(distance, dtype=np.float64).reshape(-1, 3)
@@ -201,17 +227,17 @@ class PairDistanceCost(pyceres.CostFunction):
             else robust_scale**2 * (sigma3 ** (2 - weight_power)).sum(axis=1)
         )
         self.n_vertices = int(sum(vertices_per_block))
-        self._cols = np.cumsum([0, *(3 * n for n in vertices_per_block)])
+        self._cols = [0, *itertools.accumulate(3 * n for n in vertices_per_block)]
+        self._ends = np.stack([self.edge_i, self.edge_j])  # (2, M): x[_ends] = (s_i, s_j)
         # flat positions of the (2, M, 3, 3) blocks dr_e/ds_i, dr_e/ds_j in the dense (3M, 3V)
         # Jacobian, and the row weights of those blocks (edges join two distinct vertices)
         M, n3 = self.edge_i.shape[0], 3 * self.n_vertices
-        row = 3 * np.tile(np.arange(M), 2)[:, None, None] + np.arange(3)[None, :, None]
-        col = 3 * np.concatenate([self.edge_i, self.edge_j])[:, None, None] + np.arange(3)
-        self._scatter = (row * n3 + col).reshape(-1)
-        self._ends = np.stack([self.edge_i, self.edge_j])  # (2, M): x[_ends] = (s_i, s_j)
+        rows = np.arange(3 * M).reshape(M, 3, 1)
+        self._scatter = (rows * n3 + (3 * self._ends[..., None, None] + np.arange(3))).reshape(-1)
         self._block_weight = self.sqrt_weight.reshape(1, M, 3, 1)
         self._jacobian_shape = (3 * M, n3)
         self._point: _Point | None = None  # the last point evaluated
+        self._accepted: _Point | None = None  # the last point with a Jacobian: Ceres' current x
         self.set_num_residuals(3 * self.edge_i.shape[0])
         self.set_parameter_block_sizes([3 * n for n in vertices_per_block])
 
@@ -223,17 +249,31 @@ class PairDistanceCost(pyceres.CostFunction):
     def _evaluate(self, x: FloatArray) -> _Point:
         """The evaluation at stacked vertices x (V, 3)."""
         # Ceres evaluates the residuals at a trial step, then, once it accepts the step, the
-        # Jacobian at the same point: that point's evaluation is kept for the second call
+        # Jacobian at the same point: that point's evaluation is kept for the second call.
+        # A solve ends on a trial step it does not take, so the point it returns is the one
+        # before, the last with a Jacobian: that one is kept too.
         key = x.tobytes()
-        point = self._point
-        if point is None or key != point.key:
-            geometry = pair_geometry(self.P, self.A, x[self._ends])
-            rw = self.sqrt_weight * (self.distance - np.abs(geometry.q)).reshape(-1)
-            corrector = None
-            if self.cauchy_c2 is not None:
-                rw, corrector = cauchy_edges(rw, self.cauchy_c2)
-            point = self._point = _Point(key, geometry, rw, corrector)
-        return point
+        for point in (self._point, self._accepted):
+            if point is not None and point.key == key:
+                return point
+        geometry = pair_geometry(self.camera, x[self._ends])
+        rw = self.sqrt_weight * (self.distance - np.abs(geometry.q)).reshape(-1)
+        corrector = None
+        if self.cauchy_c2 is not None:
+            rw, corrector = cauchy_edges(rw, self.cauchy_c2)
+        self._point = _Point(key, geometry, rw, corrector)
+        return self._point
+
+    def pair_jacobian_at(self, x: FloatArray) -> FloatArray:
+        """The unweighted ``pair_jacobian`` (2, M, 3, 3) at stacked vertices x (V, 3), reused
+        when x is a point Ceres evaluated last (its optimum, after a solve)."""
+        return self._raw_jacobian(self._evaluate(x))
+
+    def _raw_jacobian(self, point: _Point) -> FloatArray:
+        if point.raw_jacobian is None:
+            point.raw_jacobian = pair_jacobian(self.camera, point.geometry)
+        self._accepted = point
+        return point.raw_jacobian
 
     def _dense_jacobian(self, point: _Point) -> FloatArray:
         """The (3M, 3V) Jacobian at ``point``, zeros outside the edges' blocks."""
@@ -243,7 +283,7 @@ class PairDistanceCost(pyceres.CostFunction):
 
     def _jacobian_blocks(self, point: _Point) -> FloatArray:
         """The weighted, loss-corrected (2, M, 3, 3) blocks dr_e/ds_i, dr_e/ds_j at ``point``."""
-        blocks = self._block_weight * pair_jacobian(self.P, self.A, point.geometry)
+        blocks = self._block_weight * self._raw_jacobian(point)
         if point.corrector is not None:
             blocks = point.corrector.jacobian(blocks)
         return blocks

@@ -16,11 +16,18 @@ import numpy as np
 import pyceres
 from numpy.typing import NDArray
 
-from models.geometry import backprojection_matrix
 from models.types import Detections, PairConstraints, sigma_per_axis
 
-from .costs import PairDistanceCost, location_prior, pair_geometry, pair_jacobian, pair_residuals
-from .uncertainty import propagate_covariance
+from .costs import (
+    PairCamera,
+    PairDistanceCost,
+    location_prior,
+    pair_camera,
+    pair_geometry,
+    pair_jacobian,
+    pair_residuals,
+)
+from .uncertainty import backprojection_jacobian
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -53,6 +60,7 @@ class PairGraph:
     """The graph: V vertices (paired detections) and M edges (valid pair constraints)."""
 
     P: FloatArray  # (3, 4) camera
+    camera: PairCamera  # P in the forms the pair residuals use
     detection_index: IntArray  # (V,) which detection each vertex is
     observed: FloatArray  # (V, 3) network (u~, v~, z~)
     sigma_uv: FloatArray  # (V,) px
@@ -111,7 +119,7 @@ def observations(detections: Detections) -> FloatArray:
 
 
 def gate_pairs(
-    P: FloatArray, observed: FloatArray, variance: FloatArray, i: IntArray, j: IntArray,
+    camera: PairCamera, observed: FloatArray, variance: FloatArray, i: IntArray, j: IntArray,
     distance: FloatArray, sigma_k: FloatArray, chi2: float,
 ) -> NDArray[np.bool_]:  # fmt: skip
     """Which pairs (i, j) are plausible at the network's own s = (u, v, z) (``observed``,
@@ -121,11 +129,11 @@ def gate_pairs(
     keeps 99.73% of consistent pairs (a 3-sigma gate). Pairs of non-finite or non-positive
     vertex inputs are kept: refine's own checks turn those down."""
     with np.errstate(all="ignore"):
-        r, J_i, J_j = pair_residuals(P, observed[i], observed[j], distance)
+        r, J_i, J_j = pair_residuals(camera, observed[i], observed[j], distance)
         assert J_i is not None and J_j is not None
         C = (J_i * variance[i][:, None]) @ J_i.transpose(0, 2, 1)  # J S J^T
         C += (J_j * variance[j][:, None]) @ J_j.transpose(0, 2, 1)
-        C[:, np.arange(3), np.arange(3)] += sigma_k**2
+        C.reshape(-1, 9)[:, ::4] += sigma_k**2
         try:
             d2 = np.einsum("ma,ma->m", r, np.linalg.solve(C, r[:, :, None])[:, :, 0])
         except np.linalg.LinAlgError:
@@ -150,23 +158,29 @@ def build_graph(
     observed = observations(detections)
     sigma_uv = np.asarray(detections.sigma_uv, np.float64).reshape(-1)
     sigma_z = np.asarray(detections.sigma_depth, np.float64).reshape(-1)
+    camera = pair_camera(P)
     keep = valid
     if gate_chi2 is not None and valid.any():
         variance = np.stack([sigma_uv, sigma_uv, sigma_z], axis=1) ** 2
         keep = valid.copy()
         keep[valid] = gate_pairs(
-            P, observed, variance, i[valid], j[valid], distance[valid], sigma_k[valid], gate_chi2
-        )
+            camera, observed, variance, i[valid], j[valid], distance[valid], sigma_k[valid],
+            gate_chi2,
+        )  # fmt: skip
     i, j = i[keep], j[keep]
-    index = np.unique(np.concatenate([i, j]))
+    paired = np.zeros(len(detections), dtype=bool)
+    paired[i] = paired[j] = True
+    index = np.flatnonzero(paired)
+    vertex_of = np.cumsum(paired) - 1  # detection -> vertex index
     return PairGraph(
         P=np.array(P, dtype=np.float64),
+        camera=camera,
         detection_index=index,
         observed=observed[index],
         sigma_uv=sigma_uv[index],
         sigma_z=sigma_z[index],
-        edge_i=np.searchsorted(index, i).astype(np.int64),
-        edge_j=np.searchsorted(index, j).astype(np.int64),
+        edge_i=vertex_of[i],
+        edge_j=vertex_of[j],
         distance=distance[keep],
         sigma_k=sigma_k[keep],
         dropped_pairs=int((~valid).sum()),
@@ -187,6 +201,7 @@ class GraphProblem:
     blocks: list[FloatArray]
     formulation: Formulation
     terms: list[tuple[pyceres.CostFunction, list[int]]]
+    pair_cost: PairDistanceCost | None = None  # the vectorised formulation's one pair cost
 
     def vertices(self) -> FloatArray:
         """The current (V, 3) vertex values (a copy)."""
@@ -241,17 +256,18 @@ def build_problem(
     formulation = Formulation(formulation)
     power = Weighting(weighting).power
     terms: list[tuple[pyceres.CostFunction, list[int]]] = []
+    pair_cost = None
     if formulation is Formulation.VECTORISED:
         blocks = [start.reshape(-1).copy()]
         n = graph.n_vertices
         prior = location_prior(graph.observed, graph.sigma_uv, graph.sigma_z, power)
         terms.append((prior, [0]))
         if graph.n_edges:
-            cost = PairDistanceCost(
-                graph.P, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n],
+            pair_cost = PairDistanceCost(
+                graph.camera, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n],
                 robust_scale, power,
             )  # fmt: skip
-            terms.append((cost, [0]))
+            terms.append((pair_cost, [0]))
     else:
         blocks = [row.copy() for row in start]
         for k in range(graph.n_vertices):
@@ -260,7 +276,7 @@ def build_problem(
         for e in range(graph.n_edges):
             a, b = int(graph.edge_i[e]), int(graph.edge_j[e])
             cost = PairDistanceCost(
-                graph.P, [0], [1], graph.distance[e], graph.sigma_k[e : e + 1], [1, 1],
+                graph.camera, [0], [1], graph.distance[e], graph.sigma_k[e : e + 1], [1, 1],
                 robust_scale, power,
             )  # fmt: skip
             terms.append((cost, [a, b]))
@@ -270,7 +286,7 @@ def build_problem(
     for block in blocks:  # z is every third entry
         for k in range(2, block.size, 3):
             problem.set_parameter_lower_bound(block, k, min_depth)
-    return GraphProblem(problem, blocks, formulation, terms)
+    return GraphProblem(problem, blocks, formulation, terms, pair_cost)
 
 
 @dataclass(frozen=True)
@@ -334,33 +350,33 @@ def solve_problem(problem: GraphProblem, options: pyceres.SolverOptions) -> Solv
     )
 
 
-def _pair_jacobian_dense(graph: PairGraph, vertices: FloatArray) -> FloatArray:
-    """Dense Jacobian (3M, 3V) of the unweighted pair residuals at ``vertices``."""
-    V, M = graph.n_vertices, graph.n_edges
-    A = backprojection_matrix(graph.P)
-    ends = vertices[np.stack([graph.edge_i, graph.edge_j])]
-    J_ends = pair_jacobian(graph.P, A, pair_geometry(graph.P, A, ends))
-    J = np.zeros((M, 3, V, 3))
-    rows = np.arange(M)
-    J[rows, :, graph.edge_i] = J_ends[0]  # edges join distinct vertices: no repeats
-    J[rows, :, graph.edge_j] = J_ends[1]
-    return J.reshape(3 * M, 3 * V)
-
-
-def posterior_covariance(graph: PairGraph, vertices: FloatArray) -> tuple[FloatArray, FloatArray]:
+def posterior_covariance(
+    graph: PairGraph, vertices: FloatArray, pair_jacobian_blocks: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
     """Laplace covariance at ``vertices``: (J^T diag(1/sigma^2) J)^-1 of the raw residuals.
 
     Returns the per-vertex marginals (V, 3, 3) of (u, v, z) and of the 3D centre (x, y, z)
-    (eq. 2 propagated to first order). The location residuals' Jacobian is -I, so their
-    part of the information is diag(1/sigma^2): the priors keep the matrix positive
-    definite, so the inverse exists for any finite positive sigmas.
+    (eq. 2 propagated to first order). ``pair_jacobian_blocks``: ``pair_jacobian`` (2, M, 3,
+    3) at ``vertices`` if already at hand (``PairDistanceCost.pair_jacobian_at``). The
+    location residuals' Jacobian is -I, so their part of the information is
+    diag(1/sigma^2): the priors keep the matrix positive definite, so the inverse exists for
+    any finite positive sigmas.
     """
-    J = _pair_jacobian_dense(graph, vertices)
+    V, M = graph.n_vertices, graph.n_edges
+    if pair_jacobian_blocks is None:
+        ends = vertices[np.stack([graph.edge_i, graph.edge_j])]
+        pair_jacobian_blocks = pair_jacobian(graph.camera, pair_geometry(graph.camera, ends))
+    by_vertex = np.zeros((M, 3, V, 3))
+    rows = np.arange(M)
+    by_vertex[rows, :, graph.edge_i] = pair_jacobian_blocks[0]  # edges join distinct vertices
+    by_vertex[rows, :, graph.edge_j] = pair_jacobian_blocks[1]
+    J = by_vertex.reshape(3 * M, 3 * V)
     information = J.T @ (J / graph.sigma_k.reshape(-1, 1) ** 2)
-    prior_sigma = np.stack([graph.sigma_uv, graph.sigma_uv, graph.sigma_z], axis=1)
-    information[np.diag_indices_from(information)] += prior_sigma.reshape(-1) ** -2.0
+    prior_variance = np.stack([graph.sigma_uv, graph.sigma_uv, graph.sigma_z], axis=1) ** 2
+    information.reshape(-1)[:: 3 * V + 1] += 1.0 / prior_variance.reshape(-1)  # the diagonal
     full = np.linalg.inv(information)
-    V = graph.n_vertices
     blocks = full.reshape(V, 3, V, 3)[np.arange(V), :, np.arange(V)]  # (V, 3, 3)
-    marginal = np.asarray(0.5 * (blocks + np.swapaxes(blocks, 1, 2)), dtype=np.float64)
-    return marginal, propagate_covariance(graph.P, vertices, marginal)
+    marginal = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+    w = vertices[:, 2] * graph.camera.P22 + graph.camera.P23
+    B = backprojection_jacobian(graph.P, graph.camera.A, vertices, w)  # eq. 2's d(x, y, z)/ds
+    return marginal, B @ marginal @ np.swapaxes(B, 1, 2)

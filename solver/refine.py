@@ -9,9 +9,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from models.geometry import alpha_to_rotation_y, backproject, center_to_bottom
+from models.geometry import alpha_to_rotation_y, center_to_bottom
 from models.types import Calibration, Detections, PairConstraints
 
+from .costs import centres
 from .problem import (
     Formulation,
     PairGraph,
@@ -164,12 +165,13 @@ def refine(
     elif np.any(vertices[:, 2] <= 0):
         reason = "solution has z <= 0"
     else:
-        centre = _centres(graph, vertices)
+        centre = centres(graph.camera, vertices)  # eq. 2
         reason = _too_far(graph, centre, options)
     sigma_location = np.zeros((0, 3))
     if reason is None:
         try:
-            _, cov_xyz = posterior_covariance(graph, vertices)
+            at_optimum = problem.pair_cost.pair_jacobian_at(vertices) if problem.pair_cost else None
+            _, cov_xyz = posterior_covariance(graph, vertices, at_optimum)
             sigma_location = np.sqrt(np.diagonal(cov_xyz, axis1=1, axis2=2))
             if not np.all(np.isfinite(sigma_location)):
                 reason = "posterior covariance is not finite"
@@ -227,13 +229,9 @@ def _invalid_vertices(graph: PairGraph, detections: Detections) -> NDArray[np.in
     return idx[~(finite & positive)]
 
 
-def _centres(graph: PairGraph, uvz: FloatArray) -> FloatArray:
-    return backproject(graph.P, uvz[:, 0], uvz[:, 1], uvz[:, 2])  # eq. 2
-
-
 def _too_far(graph: PairGraph, centre: FloatArray, options: RefineOptions) -> str | None:
     """Why a solution whose vertices' 3D centres are ``centre`` moved implausibly, or None."""
-    shift = np.linalg.norm(centre - _centres(graph, graph.observed), axis=1)
+    shift = np.linalg.norm(centre - centres(graph.camera, graph.observed), axis=1)
     limit = (
         options.max_shift_m
         + options.max_shift_fraction * graph.observed[:, 2]

@@ -35,14 +35,6 @@ def backproject_jacobian(P: ArrayLike, u: ArrayLike, v: ArrayLike, z: ArrayLike)
     return backprojection_jacobian(P, backprojection_matrix(P), uvz, z * P[2, 2] + P[2, 3])
 
 
-def propagate_covariance(P: ArrayLike, uvz: ArrayLike, cov_uvz: ArrayLike) -> FloatArray:
-    """Covariance (N, 3, 3) of (x, y, z) = eq. 2 (u, v, z) from that of (u, v, z): B C B^T."""
-    s = np.asarray(uvz, dtype=np.float64).reshape(-1, 3)
-    B = backproject_jacobian(P, s[:, 0], s[:, 1], s[:, 2])
-    C = np.asarray(cov_uvz, dtype=np.float64).reshape(-1, 3, 3)
-    return np.einsum("nab,nbc,ndc->nad", B, C, B)
-
-
 def location_sigma(
     P: ArrayLike,
     u: ArrayLike,
