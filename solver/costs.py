@@ -20,48 +20,11 @@ import numpy as np
 import pyceres
 from numpy.typing import ArrayLike, NDArray
 
-from models.geometry import backprojection_matrix
+from .camera import Backprojection, backprojection
 
 FloatArray = NDArray[np.float64]
 _END_SIGN = np.array([1.0, -1.0]).reshape(2, 1, 1, 1)  # t of dq/dc = t R + ... for c_i, c_j
 _H_SIGN = np.array([-1.0, 0.0, 1.0])  # h = dR/dgamma d = (-q_z, 0, q_x) = q[::-1] * _H_SIGN
-# R(gamma) = cos R_cos + sin R_sin + R_y (rotation about the camera's y axis), stacked
-_ROTATION_BASIS = np.array(
-    [
-        [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
-        [[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
-        [[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]],
-    ]
-)
-
-
-@dataclass(frozen=True)
-class PairCamera:
-    """Eq. 2 of one camera in the forms the pair residuals use, computed once per problem
-    (``pair_camera``): c = (u w, v w, z, 1) A with w = P22 z + P23, and R(gamma) A_3^T
-    (A_3^T: columns A0, A1, A2 = dc/d(u w), dc/d(v w), dc/dz) as (cos, sin) @ ``rotated`` +
-    ``rotated_y``, flattened row-major."""
-
-    P22: float
-    P23: float
-    A: FloatArray  # (4, 3) ``models.geometry.backprojection_matrix(P)``
-    rotated: FloatArray  # (2, 9)
-    rotated_y: FloatArray  # (9,)
-
-
-def pair_camera(P: ArrayLike) -> PairCamera:
-    """``PairCamera`` of the full 3x4 P."""
-    P = np.asarray(P, dtype=np.float64)
-    A = backprojection_matrix(P)
-    rotated = (_ROTATION_BASIS @ A[:3].T).reshape(3, 9)
-    return PairCamera(float(P[2, 2]), float(P[2, 3]), A, rotated[:2], rotated[2])
-
-
-def centres(camera: PairCamera, s: FloatArray) -> FloatArray:
-    """3D centres (..., 3) of vertices s = (u, v, z) (..., 3): eq. 2 as c = (u w, v w, z, 1) A."""
-    scaled = s.copy()
-    scaled[..., :2] *= (s[..., 2] * camera.P22 + camera.P23)[..., None]
-    return scaled @ camera.A[:3] + camera.A[3]
 
 
 @dataclass(frozen=True)
@@ -70,42 +33,38 @@ class PairGeometry:
 
     ends: FloatArray  # (2, M, 3) the vertices s_i, then s_j
     q: FloatArray  # (M, 3) R(gamma_ij) (c_i - c_j)
-    cos_sin: FloatArray  # (M, 2) cos(gamma_ij) = p_z / |p|, sin(gamma_ij) = p_x / |p|
+    rotation: FloatArray  # (M, 3) (sin, 1, cos) of gamma_ij: (p_x / |p|, 1, p_z / |p|)
     inv_rho: FloatArray  # (M,) 1 / |(p_x, p_z)| for p = c_i + c_j, twice the midpoint
 
 
-def pair_geometry(camera: PairCamera, ends: FloatArray) -> PairGeometry:
+def pair_geometry(camera: Backprojection, ends: FloatArray) -> PairGeometry:
     """k^v_ij = |q|, q = R(gamma_ij) d, d = c_i - c_j (eq. 3-4), gamma_ij = arctan(p_x / p_z)
     of the midpoint p = (c_i + c_j) / 2, for ``ends`` (2, M, 3) = (s_i, s_j). For p_z < 0
-    this is gamma + pi, which flips q_x, q_z and so leaves k unchanged. Small arrays: the
-    cost is the number of numpy calls."""
-    c = centres(camera, ends)  # eq. 2, (2, M, 3)
+    this is gamma + pi, which flips q_x, q_z and so leaves k unchanged."""
+    c = camera.centres(ends)  # eq. 2, (2, M, 3)
     d = c[0] - c[1]
     p = c[0] + c[1]  # twice the midpoint: gamma is the same
     inv_rho = 1.0 / np.hypot(p[:, 0], p[:, 2])
-    cos_sin = p[:, ::-2] * inv_rho[:, None]  # (p_z, p_x) / |p|
-    cos, sin = cos_sin[:, 0], cos_sin[:, 1]
+    rotation = p * inv_rho[:, None]
+    rotation[:, 1] = 1.0
+    sin, cos = rotation[:, 0], rotation[:, 2]
     q = np.empty_like(d)
     q[:, 0] = cos * d[:, 0] - sin * d[:, 2]
     q[:, 1] = d[:, 1]
     q[:, 2] = sin * d[:, 0] + cos * d[:, 2]
-    return PairGeometry(ends, q, cos_sin, inv_rho)
+    return PairGeometry(ends, q, rotation, inv_rho)
 
 
-def pair_jacobian(camera: PairCamera, g: PairGeometry) -> FloatArray:
+def pair_jacobian(camera: Backprojection, g: PairGeometry) -> FloatArray:
     """dr/ds_i, dr/ds_j stacked, (2, M, 3, 3), of r = k~^v - |q| (``pair_geometry``).
 
     gamma depends on the variables: with h = dR/dgamma d = (-q_z, 0, q_x) and dgamma/dp =
     (p_z, 0, -p_x) / |p|^2 = e / |p| for p = c_i + c_j, e = (cos, 0, -sin) the first row of
-    R, dq/dc = t R + h e^T / |p| (t = +1 for c_i, -1 for c_j: _END_SIGN). With B = dc/ds =
-    (w A0, w A1, P22 (u A0 + v A1) + A2) (eq. 2): dq/ds = t R B + h (R B)_x / |p|, and
-    dr/ds = -sgn(q) dq/ds; d|q|/dq = sgn(q), 0 at the kink q = 0. Both ends in one pass.
+    R, dq/dc = t R + h e^T / |p| (t = +1 for c_i, -1 for c_j: _END_SIGN). With B = dc/ds
+    (eq. 2): dq/ds = t R B + h (R B)_x / |p|, and dr/ds = -sgn(q) dq/ds; d|q|/dq = sgn(q),
+    0 at the kink q = 0. Both ends in one pass.
     """
-    RA = (g.cos_sin @ camera.rotated + camera.rotated_y).reshape(-1, 3, 3)  # R A_3^T
-    RB = np.empty(g.ends.shape + (3,))  # (2, M, 3 xyz, 3 uvz)
-    w = g.ends[..., 2] * camera.P22 + camera.P23
-    RB[..., :2] = w[..., None, None] * RA[:, :, :2]
-    RB[..., 2] = (RA[:, :, :2] @ (camera.P22 * g.ends[..., :2, None]))[..., 0] + RA[:, :, 2]
+    RB = camera.rotated_jacobian(g.ends, g.rotation)  # (2, M, 3 xyz, 3 uvz)
     h = g.q[:, ::-1] * (g.inv_rho[:, None] * _H_SIGN)  # h / |p|
     J = _END_SIGN * RB + h[:, :, None] * RB[..., :1, :]
     J *= -np.sign(g.q)[:, :, None]
@@ -113,7 +72,7 @@ def pair_jacobian(camera: PairCamera, g: PairGeometry) -> FloatArray:
 
 
 def pair_residuals(
-    P: ArrayLike | PairCamera,
+    P: ArrayLike | Backprojection,
     s_i: ArrayLike,
     s_j: ArrayLike,
     distance: ArrayLike,
@@ -121,7 +80,7 @@ def pair_residuals(
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Raw pair residuals r = k~^v_ij - k^v_ij (M, 3) and dr/ds_i, dr/ds_j (M, 3, 3)
     (``pair_geometry``, ``pair_jacobian``)."""
-    camera = P if isinstance(P, PairCamera) else pair_camera(P)
+    camera = P if isinstance(P, Backprojection) else backprojection(P)
     si = np.asarray(s_i, dtype=np.float64).reshape(-1, 3)
     ends = np.stack([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)])
     g = pair_geometry(camera, ends)
@@ -170,7 +129,7 @@ def cauchy_edges(r: FloatArray, c2: FloatArray) -> tuple[FloatArray, CauchyCorre
     sigmas, and shorten every Levenberg-Marquardt step.)
     """
     re = r.reshape(-1, 3)
-    x = np.maximum(np.einsum("ij,ij->i", re, re) / c2, 1e-300)  # log1p(x) / x is exact
+    x = np.maximum((re * re).sum(axis=1) / c2, 1e-300)  # log1p(x) / x is exact
     g = np.sqrt(np.log1p(x) / x)  # sqrt(rho(s) / s); down to x -> 0, only 0 / 0 is not
     return (g[:, None] * re).reshape(-1), CauchyCorrector(re, x, g, c2)
 
@@ -199,7 +158,7 @@ class PairDistanceCost(pyceres.CostFunction):
 
     def __init__(
         self,
-        P: ArrayLike | PairCamera,
+        P: ArrayLike | Backprojection,
         edge_i: ArrayLike,
         edge_j: ArrayLike,
         distance: ArrayLike,
@@ -209,7 +168,7 @@ class PairDistanceCost(pyceres.CostFunction):
         weight_power: int = 1,
     ) -> None:
         super().__init__()
-        self.camera = P if isinstance(P, PairCamera) else pair_camera(P)
+        self.camera = P if isinstance(P, Backprojection) else backprojection(P)
         self.edge_i = np.asarray(edge_i, dtype=np.int64).reshape(-1)
         self.edge_j = np.asarray(edge_j, dtype=np.int64).reshape(-1)
         self.distance = np.asarray(distance, dtype=np.float64).reshape(-1, 3)

@@ -18,16 +18,14 @@ from numpy.typing import NDArray
 
 from models.types import Detections, PairConstraints, sigma_per_axis
 
+from .camera import Backprojection, backprojection
 from .costs import (
-    PairCamera,
     PairDistanceCost,
     location_prior,
-    pair_camera,
     pair_geometry,
     pair_jacobian,
     pair_residuals,
 )
-from .uncertainty import backprojection_jacobian
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -60,7 +58,7 @@ class PairGraph:
     """The graph: V vertices (paired detections) and M edges (valid pair constraints)."""
 
     P: FloatArray  # (3, 4) camera
-    camera: PairCamera  # P in the forms the pair residuals use
+    camera: Backprojection  # P's eq. 2, as the solver evaluates it
     detection_index: IntArray  # (V,) which detection each vertex is
     observed: FloatArray  # (V, 3) network (u~, v~, z~)
     sigma_uv: FloatArray  # (V,) px
@@ -119,7 +117,7 @@ def observations(detections: Detections) -> FloatArray:
 
 
 def gate_pairs(
-    camera: PairCamera, observed: FloatArray, variance: FloatArray, i: IntArray, j: IntArray,
+    camera: Backprojection, observed: FloatArray, variance: FloatArray, i: IntArray, j: IntArray,
     distance: FloatArray, sigma_k: FloatArray, chi2: float,
 ) -> NDArray[np.bool_]:  # fmt: skip
     """Which pairs (i, j) are plausible at the network's own s = (u, v, z) (``observed``,
@@ -158,7 +156,7 @@ def build_graph(
     observed = observations(detections)
     sigma_uv = np.asarray(detections.sigma_uv, np.float64).reshape(-1)
     sigma_z = np.asarray(detections.sigma_depth, np.float64).reshape(-1)
-    camera = pair_camera(P)
+    camera = backprojection(P)
     keep = valid
     if gate_chi2 is not None and valid.any():
         variance = np.stack([sigma_uv, sigma_uv, sigma_z], axis=1) ** 2
@@ -377,6 +375,5 @@ def posterior_covariance(
     full = np.linalg.inv(information)
     blocks = full.reshape(V, 3, V, 3)[np.arange(V), :, np.arange(V)]  # (V, 3, 3)
     marginal = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
-    w = vertices[:, 2] * graph.camera.P22 + graph.camera.P23
-    B = backprojection_jacobian(graph.P, graph.camera.A, vertices, w)  # eq. 2's d(x, y, z)/ds
+    B = graph.camera.jacobian(vertices)  # eq. 2's d(x, y, z) / d(u, v, z)
     return marginal, B @ marginal @ np.swapaxes(B, 1, 2)

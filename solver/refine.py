@@ -12,7 +12,6 @@ from numpy.typing import NDArray
 from models.geometry import alpha_to_rotation_y, center_to_bottom
 from models.types import Calibration, Detections, PairConstraints
 
-from .costs import centres
 from .problem import (
     Formulation,
     PairGraph,
@@ -165,7 +164,7 @@ def refine(
     elif np.any(vertices[:, 2] <= 0):
         reason = "solution has z <= 0"
     else:
-        centre = centres(graph.camera, vertices)  # eq. 2
+        centre = graph.camera.centres(vertices)  # eq. 2
         reason = _too_far(graph, centre, options)
     sigma_location = np.zeros((0, 3))
     if reason is None:
@@ -231,7 +230,7 @@ def _invalid_vertices(graph: PairGraph, detections: Detections) -> NDArray[np.in
 
 def _too_far(graph: PairGraph, centre: FloatArray, options: RefineOptions) -> str | None:
     """Why a solution whose vertices' 3D centres are ``centre`` moved implausibly, or None."""
-    shift = np.linalg.norm(centre - centres(graph.camera, graph.observed), axis=1)
+    shift = np.linalg.norm(centre - graph.camera.centres(graph.observed), axis=1)
     limit = (
         options.max_shift_m
         + options.max_shift_fraction * graph.observed[:, 2]

@@ -9,30 +9,16 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.geometry import backprojection_matrix
+from .camera import backprojection
 
 FloatArray = NDArray[np.float64]
 
 
-def backprojection_jacobian(
-    P: FloatArray, A: FloatArray, uvz: FloatArray, w: FloatArray
-) -> FloatArray:
-    """d(x, y, z) / d(u, v, z) (..., 3, 3) of eq. 2 in its linear form c = (u w, v w, z, 1) A
-    (A = ``models.geometry.backprojection_matrix(P)``, ``w`` = P22 z + P23 of each ``uvz``):
-    columns w A_0, w A_1 and P22 (u A_0 + v A_1) + A_2 (A's rows A_k)."""
-    B = np.empty(uvz.shape + (3,))
-    B[..., :2] = w[..., None, None] * A[:2].T
-    B[..., 2] = (P[2, 2] * uvz[..., :2]) @ A[:2] + A[2]
-    return B
-
-
 def backproject_jacobian(P: ArrayLike, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> FloatArray:
     """d(x, y, z) / d(u, v, z) of eq. 2 with the full 3x4 P, shape (N, 3, 3): rows (x, y, z),
-    columns (u, v, z) (``backprojection_jacobian``)."""
-    P = np.asarray(P, dtype=np.float64)
+    columns (u, v, z) (``solver.camera.Backprojection.jacobian``)."""
     u, v, z = np.broadcast_arrays(*(np.atleast_1d(np.asarray(a, np.float64)) for a in (u, v, z)))
-    uvz = np.stack([u, v, z], axis=-1)
-    return backprojection_jacobian(P, backprojection_matrix(P), uvz, z * P[2, 2] + P[2, 3])
+    return backprojection(P).jacobian(np.stack([u, v, z], axis=-1))
 
 
 def location_sigma(
