@@ -5,6 +5,7 @@ small arrays, which is what the solver's time is made of.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,8 +60,14 @@ class Backprojection:
 
 
 def backprojection(P: ArrayLike) -> Backprojection:
-    """``Backprojection`` of the full 3x4 camera matrix P."""
-    P = np.asarray(P, dtype=np.float64)
+    """``Backprojection`` of the full 3x4 camera matrix P. A stream's frames share one camera,
+    so the last few are kept (read-only)."""
+    return _backprojection(np.ascontiguousarray(P, dtype=np.float64).reshape(3, 4).tobytes())
+
+
+@functools.lru_cache(maxsize=8)
+def _backprojection(P_bytes: bytes) -> Backprojection:
+    P = np.frombuffer(P_bytes, dtype=np.float64).reshape(3, 4)
     A = backprojection_matrix(P)
     P22, P23 = P[2, 2], P[2, 3]
     slope = np.zeros((3, 3, 3))  # [s component, xyz, uvz]
@@ -71,13 +78,16 @@ def backprojection(P: ArrayLike) -> Backprojection:
     offset = np.stack([P23 * A[0], P23 * A[1], A[2]], axis=1)
     rotated_slope = np.einsum("kab,sbc->skac", ROTATION_BASIS, slope)
     rotated_offset = ROTATION_BASIS @ offset
-    return Backprojection(
-        scale_slope=np.array([P22, P22, 0.0]),
-        scale_offset=np.array([P23, P23, 1.0]),
-        A3=A[:3].copy(),
-        a3=A[3].copy(),
-        jacobian_slope=slope.reshape(3, 9),
-        jacobian_offset=offset.reshape(9),
-        rotated_slope=rotated_slope.reshape(3, 27),
-        rotated_offset=rotated_offset.reshape(27),
-    )
+    arrays = {
+        "scale_slope": np.array([P22, P22, 0.0]),
+        "scale_offset": np.array([P23, P23, 1.0]),
+        "A3": A[:3].copy(),
+        "a3": A[3].copy(),
+        "jacobian_slope": slope.reshape(3, 9),
+        "jacobian_offset": offset.reshape(9),
+        "rotated_slope": rotated_slope.reshape(3, 27),
+        "rotated_offset": rotated_offset.reshape(27),
+    }
+    for array in arrays.values():
+        array.flags.writeable = False
+    return Backprojection(**arrays)

@@ -26,6 +26,7 @@ from solver import (
     location_sigma,
     refine,
 )
+from solver.camera import backprojection
 from solver.costs import PairDistanceCost, pair_residuals
 from solver.problem import build_graph, build_problem
 
@@ -134,6 +135,32 @@ def test_backproject_jacobian_matches_finite_differences():
     for n in range(6):
         num = _numeric_jacobian(lambda x: backproject(P2, x[0], x[1], x[2]), s[n])
         np.testing.assert_allclose(J[n], num, atol=1e-7)
+
+
+def test_backprojection_forms_agree_with_eq_2_for_a_general_camera():
+    """The solver's precomputed eq. 2 (skew, P22 != 1, P23 != 0, as P's of other cameras may
+    be) gives backproject's centres and Jacobian, R(gamma) B for its rotation argument, and
+    a second camera its own values although the last cameras are cached."""
+    P = np.array([[700.0, 1.5, 600.0, 40.0], [0.0, 690.0, 180.0, -3.0], [0.0, 0.0, 1.02, 0.3]])
+    rng = np.random.default_rng(5)
+    s = np.stack([rng.uniform(0, 1240, 6), rng.uniform(0, 375, 6), rng.uniform(2, 80, 6)], 1)
+    camera = backprojection(P)
+    np.testing.assert_allclose(camera.centres(s), backproject(P, *s.T), rtol=1e-12)
+    B = camera.jacobian(s)
+    np.testing.assert_allclose(B, backproject_jacobian(P, *s.T), rtol=1e-12)
+    for n in range(6):
+        num = _numeric_jacobian(lambda x: backproject(P, x[0], x[1], x[2]), s[n])
+        np.testing.assert_allclose(B[n], num, atol=1e-7)
+    gamma = rng.uniform(-1.0, 1.0, 6)
+    R = np.zeros((6, 3, 3))
+    R[:, 0, 0] = R[:, 2, 2] = np.cos(gamma)
+    R[:, 0, 2], R[:, 2, 0], R[:, 1, 1] = -np.sin(gamma), np.sin(gamma), 1.0
+    rotation = np.stack([np.sin(gamma), np.ones(6), np.cos(gamma)], axis=1)
+    np.testing.assert_allclose(camera.rotated_jacobian(s[None], rotation)[0], R @ B, atol=1e-12)
+    assert backprojection(P.copy()) is camera
+    assert not camera.jacobian_slope.flags.writeable
+    other = backprojection(P2)
+    np.testing.assert_allclose(other.centres(s), backproject(P2, *s.T), rtol=1e-12)
 
 
 def test_location_sigma_is_the_closed_form_for_a_plain_pinhole():
