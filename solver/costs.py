@@ -27,7 +27,7 @@ _END_SIGN = np.array([1.0, -1.0]).reshape(2, 1, 1, 1)  # t of dq/dc = t R + ... 
 _H_SIGN = np.array([-1.0, 0.0, 1.0])  # h = dR/dgamma d = (-q_z, 0, q_x) = q[::-1] * _H_SIGN
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class PairGeometry:
     """What the pair residuals and their Jacobian share at one point (``pair_geometry``)."""
 
@@ -35,6 +35,14 @@ class PairGeometry:
     q: FloatArray  # (M, 3) R(gamma_ij) (c_i - c_j)
     rotation: FloatArray  # (M, 3) (sin, 1, cos) of gamma_ij: (p_x / |p|, 1, p_z / |p|)
     inv_rho: FloatArray  # (M,) 1 / |(p_x, p_z)| for p = c_i + c_j, twice the midpoint
+    jacobian: FloatArray | None = None  # (2, M, 3, 3) ``pair_jacobian`` here, once computed
+
+    def subset(self, keep: NDArray[np.bool_]) -> PairGeometry:
+        """The geometry of the pairs ``keep`` (M,) selects, in their order."""
+        jacobian = None if self.jacobian is None else self.jacobian[:, keep]
+        return PairGeometry(
+            self.ends[:, keep], self.q[keep], self.rotation[keep], self.inv_rho[keep], jacobian
+        )
 
 
 def pair_geometry(camera: Backprojection, ends: FloatArray) -> PairGeometry:
@@ -77,21 +85,18 @@ def pair_residuals(
     s_j: ArrayLike,
     distance: ArrayLike,
     jacobian: bool = True,
-) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-    """Raw pair residuals r = k~^v_ij - k^v_ij (M, 3) and dr/ds_i, dr/ds_j (M, 3, 3)
-    (``pair_geometry``, ``pair_jacobian``)."""
+) -> tuple[FloatArray, PairGeometry]:
+    """Raw pair residuals r = k~^v_ij - k^v_ij (M, 3) of vertices s_i, s_j (M, 3) and their
+    ``PairGeometry``, with its Jacobian dr/ds_i, dr/ds_j (``pair_jacobian``) if asked."""
     camera = P if isinstance(P, Backprojection) else backprojection(P)
     si = np.asarray(s_i, dtype=np.float64).reshape(-1, 3)
-    ends = np.stack([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)])
-    g = pair_geometry(camera, ends)
-    r = np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(g.q)
-    if not jacobian:
-        return r, None, None
-    J = pair_jacobian(camera, g)
-    return r, J[0], J[1]
+    g = pair_geometry(camera, np.stack([si, np.asarray(s_j, dtype=np.float64).reshape(-1, 3)]))
+    if jacobian:
+        g.jacobian = pair_jacobian(camera, g)
+    return np.asarray(distance, dtype=np.float64).reshape(-1, 3) - np.abs(g.q), g
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class CauchyCorrector:
     """What the per-edge Cauchy loss needs, at one point, to correct the Jacobian there
     (``cauchy_edges``; computed only when a Jacobian is asked for at that point)."""
@@ -134,15 +139,15 @@ def cauchy_edges(r: FloatArray, c2: FloatArray) -> tuple[FloatArray, CauchyCorre
     return (g[:, None] * re).reshape(-1), CauchyCorrector(re, x, g, c2)
 
 
-@dataclass
+@dataclass(slots=True)
 class _Point:
     """One point's evaluation: what its residuals and its Jacobian share."""
 
     key: bytes  # x.tobytes()
     geometry: PairGeometry
     residuals: FloatArray  # (3M,) weighted, after the loss
+    finite: bool  # all residuals finite (Ceres rejects the point otherwise)
     corrector: CauchyCorrector | None
-    raw_jacobian: FloatArray | None = None  # (2, M, 3, 3) ``pair_jacobian``, once asked for
 
 
 class PairDistanceCost(pyceres.CostFunction):
@@ -215,13 +220,20 @@ class PairDistanceCost(pyceres.CostFunction):
         for point in (self._point, self._accepted):
             if point is not None and point.key == key:
                 return point
-        geometry = pair_geometry(self.camera, x[self._ends])
+        self._point = self._point_at(key, pair_geometry(self.camera, x[self._ends]))
+        return self._point
+
+    def seed(self, x: FloatArray, geometry: PairGeometry) -> None:
+        """Take ``geometry`` (and its Jacobian, if it has one) as the evaluation at stacked
+        vertices x (V, 3): the gate's, at the observations the solve starts from."""
+        self._point = self._point_at(x.tobytes(), geometry)
+
+    def _point_at(self, key: bytes, geometry: PairGeometry) -> _Point:
         rw = self.sqrt_weight * (self.distance - np.abs(geometry.q)).reshape(-1)
         corrector = None
         if self.cauchy_c2 is not None:
             rw, corrector = cauchy_edges(rw, self.cauchy_c2)
-        self._point = _Point(key, geometry, rw, corrector)
-        return self._point
+        return _Point(key, geometry, rw, bool(np.isfinite(rw).all()), corrector)
 
     def pair_jacobian_at(self, x: FloatArray) -> FloatArray:
         """The unweighted ``pair_jacobian`` (2, M, 3, 3) at stacked vertices x (V, 3), reused
@@ -229,10 +241,10 @@ class PairDistanceCost(pyceres.CostFunction):
         return self._raw_jacobian(self._evaluate(x))
 
     def _raw_jacobian(self, point: _Point) -> FloatArray:
-        if point.raw_jacobian is None:
-            point.raw_jacobian = pair_jacobian(self.camera, point.geometry)
+        if point.geometry.jacobian is None:
+            point.geometry.jacobian = pair_jacobian(self.camera, point.geometry)
         self._accepted = point
-        return point.raw_jacobian
+        return point.geometry.jacobian
 
     def _dense_jacobian(self, point: _Point) -> FloatArray:
         """The (3M, 3V) Jacobian at ``point``, zeros outside the edges' blocks."""
@@ -255,15 +267,18 @@ class PairDistanceCost(pyceres.CostFunction):
     ) -> bool:
         x = parameters[0] if len(parameters) == 1 else np.concatenate(parameters)
         point = self._evaluate(x.reshape(-1, 3))
-        if not np.isfinite(point.residuals).all():
+        if not point.finite:
             return False
         residuals[:] = point.residuals
-        if jacobians is None or all(out is None for out in jacobians):
+        if jacobians is None:
             return True
-        if len(jacobians) == 1 and (out := jacobians[0]) is not None:
-            # one stacked block: its row-major (3M, 3V) Jacobian, written in place
-            out.fill(0.0)
-            out[self._scatter] = self._jacobian_blocks(point).reshape(-1)
+        if len(jacobians) == 1:
+            if (out := jacobians[0]) is not None:
+                # one stacked block: its row-major (3M, 3V) Jacobian, written in place
+                out.fill(0.0)
+                out[self._scatter] = self._jacobian_blocks(point).reshape(-1)
+            return True
+        if all(out is None for out in jacobians):
             return True
         J = self._dense_jacobian(point)
         for b, block_out in enumerate(jacobians):

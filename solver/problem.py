@@ -21,6 +21,7 @@ from models.types import Detections, PairConstraints, sigma_per_axis
 from .camera import Backprojection, backprojection
 from .costs import (
     PairDistanceCost,
+    PairGeometry,
     location_prior,
     pair_geometry,
     pair_jacobian,
@@ -69,6 +70,8 @@ class PairGraph:
     sigma_k: FloatArray  # (M, 3) m, per axis of k^v
     dropped_pairs: int  # constraints left out (non-finite, sigma <= 0, bad or equal indices)
     gated_pairs: int = 0  # valid constraints left out as implausible (``gate_pairs``)
+    # the edges' geometry (and Jacobian) at the observations, where the gate evaluated them
+    at_observed: PairGeometry | None = None
 
     @property
     def n_vertices(self) -> int:
@@ -119,26 +122,28 @@ def observations(detections: Detections) -> FloatArray:
 def gate_pairs(
     camera: Backprojection, observed: FloatArray, variance: FloatArray, i: IntArray, j: IntArray,
     distance: FloatArray, sigma_k: FloatArray, chi2: float,
-) -> NDArray[np.bool_]:  # fmt: skip
+) -> tuple[NDArray[np.bool_], PairGeometry]:  # fmt: skip
     """Which pairs (i, j) are plausible at the network's own s = (u, v, z) (``observed``,
     (N, 3), with ``variance`` (N, 3) = (sigma_uv^2, sigma_uv^2, sigma_z^2)):
     d^2 = r^T C^-1 r <= ``chi2`` with C = diag(sigma_k^2) + J_i S_i J_i^T + J_j S_j J_j^T,
-    S = diag(variance) (r, J_i, J_j from ``pair_residuals``). 3 degrees of freedom: 14.16
+    S = diag(variance) (r and J_i, J_j from ``pair_residuals``). 3 degrees of freedom: 14.16
     keeps 99.73% of consistent pairs (a 3-sigma gate). Pairs of non-finite or non-positive
-    vertex inputs are kept: refine's own checks turn those down."""
+    vertex inputs are kept: refine's own checks turn those down. Also returns the pairs'
+    geometry there, with its Jacobian (``pair_residuals``): where the solve starts."""
     with np.errstate(all="ignore"):
-        r, J_i, J_j = pair_residuals(camera, observed[i], observed[j], distance)
-        assert J_i is not None and J_j is not None
+        r, at_observed = pair_residuals(camera, observed[i], observed[j], distance)
+        assert at_observed.jacobian is not None
+        J_i, J_j = at_observed.jacobian
         C = (J_i * variance[i][:, None]) @ J_i.transpose(0, 2, 1)  # J S J^T
         C += (J_j * variance[j][:, None]) @ J_j.transpose(0, 2, 1)
         C.reshape(-1, 9)[:, ::4] += sigma_k**2
         try:
             d2 = np.einsum("ma,ma->m", r, np.linalg.solve(C, r[:, :, None])[:, :, 0])
         except np.linalg.LinAlgError:
-            return np.ones(i.shape[0], dtype=bool)
+            return np.ones(i.shape[0], dtype=bool), at_observed
         sane = np.all(np.isfinite(observed) & np.isfinite(variance), axis=1)
         sane &= (observed[:, 2] > 0) & np.all(variance > 0, axis=1)
-    return ~(d2 > chi2) | ~(sane[i] & sane[j])
+    return ~(d2 > chi2) | ~(sane[i] & sane[j]), at_observed
 
 
 def build_graph(
@@ -157,14 +162,16 @@ def build_graph(
     sigma_uv = np.asarray(detections.sigma_uv, np.float64).reshape(-1)
     sigma_z = np.asarray(detections.sigma_depth, np.float64).reshape(-1)
     camera = backprojection(P)
-    keep = valid
+    keep, at_observed = valid, None
     if gate_chi2 is not None and valid.any():
         variance = np.stack([sigma_uv, sigma_uv, sigma_z], axis=1) ** 2
-        keep = valid.copy()
-        keep[valid] = gate_pairs(
+        plausible, at_valid = gate_pairs(
             camera, observed, variance, i[valid], j[valid], distance[valid], sigma_k[valid],
             gate_chi2,
         )  # fmt: skip
+        keep = valid.copy()
+        keep[valid] = plausible
+        at_observed = at_valid.subset(plausible)
     i, j = i[keep], j[keep]
     paired = np.zeros(len(detections), dtype=bool)
     paired[i] = paired[j] = True
@@ -183,6 +190,7 @@ def build_graph(
         sigma_k=sigma_k[keep],
         dropped_pairs=int((~valid).sum()),
         gated_pairs=int((valid & ~keep).sum()),
+        at_observed=at_observed,
     )
 
 
@@ -265,6 +273,8 @@ def build_problem(
                 graph.camera, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n],
                 robust_scale, power,
             )  # fmt: skip
+            if graph.at_observed is not None and np.array_equal(start, graph.observed):
+                pair_cost.seed(start, graph.at_observed)  # the gate's evaluation
             terms.append((pair_cost, [0]))
     else:
         blocks = [row.copy() for row in start]

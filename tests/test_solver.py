@@ -176,7 +176,7 @@ def test_location_sigma_is_the_closed_form_for_a_plain_pinhole():
 def test_pair_residuals_are_eq_3_minus_the_prediction():
     truth, det, pairs = _scene(2)
     s = np.concatenate([det.center_uv, det.depth[:, None]], axis=1)
-    r, _, _ = pair_residuals(P2, s[pairs.i], s[pairs.j], pairs.distance, jacobian=False)
+    r, _ = pair_residuals(P2, s[pairs.i], s[pairs.j], pairs.distance, jacobian=False)
     c = det.center
     np.testing.assert_allclose(r, pairs.distance - pair_distance(c[pairs.i], c[pairs.j]))
 
@@ -187,7 +187,9 @@ def test_pair_jacobian_matches_finite_differences_including_gamma():
     si = np.stack([rng.uniform(50, 1200, m), rng.uniform(150, 260, m), rng.uniform(5, 60, m)], 1)
     sj = np.stack([rng.uniform(50, 1200, m), rng.uniform(150, 260, m), rng.uniform(5, 60, m)], 1)
     k = rng.uniform(0.5, 6.0, (m, 3))
-    _, J_i, J_j = pair_residuals(P2, si, sj, k)
+    _, at = pair_residuals(P2, si, sj, k)
+    assert at.jacobian is not None
+    J_i, J_j = at.jacobian
     worst_without_gamma = 0.0
     for n in range(m):
 
@@ -252,6 +254,34 @@ def test_pair_cost_reuses_its_evaluation_only_at_the_same_point(robust_scale):
         if jacobian:
             np.testing.assert_array_equal(J, J_new)
     assert not np.allclose(kept.weighted(x1, False)[0], kept.weighted(x2, False)[0])
+
+
+def test_the_gates_evaluation_seeds_the_solve_exactly():
+    """The solve starts from the gate's geometry and Jacobian at the observations: the
+    seeded cost's residuals and Jacobian there are bit-identical to a fresh evaluation, also
+    when the gate leaves a pair out."""
+    _, det, pairs = _scene(22, n=8)
+    distance = pairs.distance.copy()
+    distance[0, 0] += 8.0
+    corrupted = PairConstraints(pairs.i, pairs.j, distance, pairs.sigma)
+    graph = build_graph(det, corrupted, P2, gate_chi2=14.16)
+    assert graph.gated_pairs == 1
+    assert graph.at_observed is not None and graph.at_observed.jacobian is not None
+
+    def cost():
+        return PairDistanceCost(
+            graph.camera, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k,
+            [graph.n_vertices], 2.0,
+        )  # fmt: skip
+
+    seeded, fresh = cost(), cost()
+    seeded.seed(graph.observed, graph.at_observed)
+    for jacobian in (False, True):
+        r, J = seeded.weighted(graph.observed, jacobian)
+        r_new, J_new = fresh.weighted(graph.observed, jacobian)
+        assert _same_bits(r, r_new) and _same_bits(J, J_new)
+    problem = build_problem(graph, robust_scale=2.0)
+    assert problem.pair_cost is not None and problem.pair_cost._point is not None
 
 
 # --- The optimum ----------------------------------------------------------------------------
