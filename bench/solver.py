@@ -266,8 +266,8 @@ def timing(
         for k, scene in enumerate([scenes[0]] * 3 + scenes):  # three warm-up calls
             calib = Calibration(scene.layout.P)
             for f in formulations if k % 2 else formulations[::-1]:
-                wall, cpu = time.perf_counter(), time.thread_time()
                 options = replace(base, formulation=f)
+                wall, cpu = time.perf_counter(), time.thread_time()
                 _, summary = refine(scene.detections, scene.pairs, calib, options)
                 cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
                 if k < 3:

@@ -158,7 +158,9 @@ class PairDistanceCost(pyceres.CostFunction):
     (V, 3) vertices; ``vertices_per_block`` says how many each block holds, and
     ``edge_i``/``edge_j`` index rows of the stack. So one class serves a residual block per
     pair (blocks [s_i], [s_j], edge (0, 1)) and one block for all pairs on a single stacked
-    parameter block.
+    parameter block. On that single block, ``location`` (``location_term``) appends the
+    vertices' location residuals to the same cost: building Ceres' C++ ``NormalPrior`` for
+    every frame costs more than these residuals cost in Python over a whole solve.
     """
 
     def __init__(
@@ -171,6 +173,7 @@ class PairDistanceCost(pyceres.CostFunction):
         vertices_per_block: Sequence[int],
         robust_scale: float | None = None,
         weight_power: int = 1,
+        location: LocationTerm | None = None,
     ) -> None:
         super().__init__()
         self.camera = P if isinstance(P, Backprojection) else backprojection(P)
@@ -202,11 +205,18 @@ class PairDistanceCost(pyceres.CostFunction):
         self._jacobian_shape = (3 * M, n3)
         self._point: _Point | None = None  # the last point evaluated
         self._accepted: _Point | None = None  # the last point with a Jacobian: Ceres' current x
-        self.set_num_residuals(3 * self.edge_i.shape[0])
+        self.location = location
+        if location is not None:
+            if len(vertices_per_block) != 1 or location.observed.shape != (n3,):
+                raise ValueError("a location term needs one stacked block of its vertices")
+            # its Jacobian: sqrt(W) on the diagonal of the rows after the pairs'
+            self._location_scatter = (3 * M + np.arange(n3)) * n3 + np.arange(n3)
+        self.set_num_residuals(3 * M + (0 if location is None else n3))
         self.set_parameter_block_sizes([3 * n for n in vertices_per_block])
 
     def weighted(self, x: FloatArray, jacobian: bool) -> tuple[FloatArray, FloatArray | None]:
-        """Weighted residuals (3M,) and their dense Jacobian (3M, 3V) at stacked vertices x."""
+        """Weighted pair residuals (3M,) and their dense Jacobian (3M, 3V) at stacked vertices
+        x (the location term's are not among them)."""
         point = self._evaluate(x)
         return point.residuals, self._dense_jacobian(point) if jacobian else None
 
@@ -269,14 +279,22 @@ class PairDistanceCost(pyceres.CostFunction):
         point = self._evaluate(x.reshape(-1, 3))
         if not point.finite:
             return False
-        residuals[:] = point.residuals
+        location = self.location
+        if location is None:
+            residuals[:] = point.residuals
+        else:
+            n_pair = point.residuals.shape[0]
+            residuals[:n_pair] = point.residuals
+            residuals[n_pair:] = (x - location.observed) * location.sqrt_weight
         if jacobians is None:
             return True
         if len(jacobians) == 1:
             if (out := jacobians[0]) is not None:
-                # one stacked block: its row-major (3M, 3V) Jacobian, written in place
+                # one stacked block: its row-major (3M [+ 3V], 3V) Jacobian, written in place
                 out.fill(0.0)
                 out[self._scatter] = self._jacobian_blocks(point).reshape(-1)
+                if location is not None:
+                    out[self._location_scatter] = location.sqrt_weight
             return True
         if all(out is None for out in jacobians):
             return True
@@ -287,20 +305,39 @@ class PairDistanceCost(pyceres.CostFunction):
         return True
 
 
+@dataclass(frozen=True)
+class LocationTerm:
+    """The location residuals (s - s~) sqrt(W) of V stacked vertices (``location_term``)."""
+
+    observed: FloatArray  # (3V,) s~
+    sqrt_weight: FloatArray  # (3V,)
+
+
+def location_term(
+    observed: ArrayLike, sigma_uv: ArrayLike, sigma_z: ArrayLike, weight_power: int = 1
+) -> LocationTerm:
+    """The paper's object location error (u~ - u, v~ - v, z~ - z) with W = 1/sigma^uv on u and
+    v and 1/sigma^z on z (``weight_power=2``: 1/sigma^2, inverse variance), as residuals
+    (s - s~) sqrt(W) (the sign is flipped, which changes neither cost nor optimum), for
+    ``PairDistanceCost(location=...)``."""
+    sigma = _location_sigma(sigma_uv, sigma_z)
+    return LocationTerm(
+        np.array(observed, dtype=np.float64).reshape(-1), sigma ** (-0.5 * weight_power)
+    )
+
+
 def location_prior(
     observed: ArrayLike, sigma_uv: ArrayLike, sigma_z: ArrayLike, weight_power: int = 1
 ) -> pyceres.CostFunction:
-    """Vertex residuals (s - s~) / sqrt(sigma), 3 per vertex, on one stacked (3V,) block
-    (``weight_power=2``: (s - s~) / sigma, inverse-variance weights).
-
-    The paper's object location error (u~ - u, v~ - v, z~ - z) with W = 1/sigma^uv on u and v
-    and 1/sigma^z on z (the sign is flipped, which changes neither cost nor optimum). It is
-    linear, so it is Ceres' C++ ``NormalPrior`` with covariance diag(sigma): residual
-    A (x - b), A = chol(diag(1/sigma)) = diag(1/sqrt(sigma)), Jacobian A. Keeping it out of
-    Python saves one callback per evaluation.
-    """
+    """``location_term``'s residuals as Ceres' C++ ``NormalPrior`` on their own block (one per
+    vertex in the per-residual formulation): covariance diag(sigma^weight_power), residual
+    A (x - b) with A = chol(diag(sigma^-weight_power)), Jacobian A."""
     mean = np.asarray(observed, dtype=np.float64).reshape(-1)
-    uv = np.asarray(sigma_uv, np.float64).reshape(-1)
-    z = np.asarray(sigma_z, np.float64).reshape(-1)
-    sigma = np.stack([uv, uv, z], axis=1).reshape(-1)
+    sigma = _location_sigma(sigma_uv, sigma_z)
     return pyceres.factors.NormalPrior(mean, np.diag(sigma**weight_power))
+
+
+def _location_sigma(sigma_uv: ArrayLike, sigma_z: ArrayLike) -> FloatArray:
+    """(sigma_uv, sigma_uv, sigma_z) of each vertex, flattened (3V,)."""
+    uv = np.asarray(sigma_uv, np.float64).reshape(-1)
+    return np.stack([uv, uv, np.asarray(sigma_z, np.float64).reshape(-1)], axis=1).reshape(-1)

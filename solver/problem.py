@@ -23,6 +23,7 @@ from .costs import (
     PairDistanceCost,
     PairGeometry,
     location_prior,
+    location_term,
     pair_geometry,
     pair_jacobian,
     pair_residuals,
@@ -266,16 +267,18 @@ def build_problem(
     if formulation is Formulation.VECTORISED:
         blocks = [start.reshape(-1).copy()]
         n = graph.n_vertices
-        prior = location_prior(graph.observed, graph.sigma_uv, graph.sigma_z, power)
-        terms.append((prior, [0]))
         if graph.n_edges:
+            location = location_term(graph.observed, graph.sigma_uv, graph.sigma_z, power)
             pair_cost = PairDistanceCost(
                 graph.camera, graph.edge_i, graph.edge_j, graph.distance, graph.sigma_k, [n],
-                robust_scale, power,
+                robust_scale, power, location,
             )  # fmt: skip
             if graph.at_observed is not None and np.array_equal(start, graph.observed):
                 pair_cost.seed(start, graph.at_observed)  # the gate's evaluation
             terms.append((pair_cost, [0]))
+        else:
+            prior = location_prior(graph.observed, graph.sigma_uv, graph.sigma_z, power)
+            terms.append((prior, [0]))
     else:
         blocks = [row.copy() for row in start]
         for k in range(graph.n_vertices):
