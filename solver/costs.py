@@ -5,9 +5,11 @@ centre in image pixels and the centre depth in metres. The 3D centre c_i is eq. 
 camera's full 3x4 P (``models.geometry.backproject``).
 
 The math lives in pure vectorised functions (``pair_residuals`` = ``pair_geometry`` then
-``pair_jacobian``, and ``cauchy_edges``); ``PairDistanceCost`` (a Python
-``pyceres.CostFunction``) is a thin adapter over them, and ``location_prior`` is Ceres' C++
-``NormalPrior`` (the location term is linear, its Jacobian -I).
+``pair_jacobian``, and ``cauchy_edges``) over eq. 2 as ``solver.camera.Backprojection``
+evaluates it; ``PairDistanceCost`` (a Python ``pyceres.CostFunction``) is a thin adapter over
+them, which in the vectorised formulation also carries the linear location term
+(``location_term``; its Jacobian is the constant sqrt(W)). ``location_prior`` is the same
+term as Ceres' C++ ``NormalPrior``, for the per-residual formulation.
 """
 
 from __future__ import annotations
