@@ -1,6 +1,6 @@
 """Eq. 2 (the back-projection of (u, v, z) to the 3D centre) of one camera, in the forms the
-pair solver's inner loop uses. Built once per problem; every method is a few numpy calls on
-small arrays, which is what the solver's time is made of.
+pair solver's inner loop uses. Built once per camera (the last 8 are kept); every method is a
+few numpy calls on small arrays, which is what the solver's time is made of.
 """
 
 from __future__ import annotations
