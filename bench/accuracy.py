@@ -13,7 +13,9 @@ row) and on ("MonoPair"), then evaluates with the official-rules evaluator:
   @0.5 (moderate), refinement off and on, and false positives per frame at the service's
   default score threshold. Real frames are only measured here, never trained or tuned on.
   They get the model's depth scale (``monopair adapt-depth``), and are reported without it
-  too; rendered frames are measured at ``RENDERED_DEPTH_SCALE``.
+  too; rendered frames are measured at ``RENDERED_DEPTH_SCALE``;
+- with ``--jpeg Q``, every frame (rendered and real) is first encoded as a JPEG of quality Q
+  and decoded by the service's decoder, as a camera's upload would arrive.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import json
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -129,12 +132,13 @@ def real_report(
     threshold: float,
     default_threshold: float,
     depth_scale: float | None = None,
+    jpeg_quality: int | None = None,
 ) -> dict:
     """The model on labelled real frames: Car AP40 (2D@0.7, BEV/3D@0.5) and FP per frame, at
     ``depth_scale`` (None: the model's, measured for real photographs)."""
     ds = KittiDataset(root)
     frames = ds.frames(None)
-    off, on, _ = run_detector(ds, frames, detector, threshold, depth_scale)
+    off, on, _ = run_detector(ds, frames, detector, threshold, depth_scale, jpeg_quality)
     gt = {f: ds.label(f) for f in frames}
     out: dict = {
         "frames": len(frames),
@@ -183,12 +187,26 @@ def real_table(rendered_off: dict, rendered_on: dict, *reals: dict) -> str:
     return "\n".join(lines)
 
 
+def load_image(path: Path, jpeg_quality: int | None = None) -> np.ndarray:
+    """The frame at ``path`` as the service decodes it; with ``jpeg_quality``, after a round
+    trip through a JPEG of that quality (OpenCV's encoder, the service's decoder)."""
+    data = path.read_bytes()
+    if jpeg_quality is not None:
+        bgr = cv2.cvtColor(decode_image(data), cv2.COLOR_RGB2BGR)
+        ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        if not ok:
+            raise RuntimeError(f"JPEG encoding of {path} failed")
+        data = encoded.tobytes()
+    return decode_image(data)
+
+
 def run_detector(
     ds: KittiDataset,
     frames: list[str],
     detector: Detector,
     threshold: float,
     depth_scale: float | None = RENDERED_DEPTH_SCALE,
+    jpeg_quality: int | None = None,
 ):
     """Predictions without and with refinement, plus per-stage times (ms)."""
     off: dict[str, list[KittiObject]] = {}
@@ -201,7 +219,7 @@ def run_detector(
     }
     options = PipelineOptions(score_threshold=threshold, refine=False, depth_scale=depth_scale)
     for frame in tqdm(frames, desc="detect", unit="frame"):
-        image = decode_image(ds.image_path(frame).read_bytes())
+        image = load_image(ds.image_path(frame), jpeg_quality)
         camera = ds.calib(frame).camera
         result = detector.detect(image, camera, options)
         times["network_and_decode"].append(sum(result.timings_ms.values()))
@@ -301,12 +319,21 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="labelled real KITTI frames to report beside (e.g. ../shared/kitti_real_dev)",
     )
+    parser.add_argument(
+        "--jpeg",
+        type=int,
+        default=None,
+        metavar="Q",
+        help="send every frame as a JPEG of quality Q",
+    )
     args = parser.parse_args(argv)
 
     ds = KittiDataset(Path(args.data))
     frames = ds.frames(args.split)[: args.limit] if args.limit else ds.frames(args.split)
     detector = Detector(args.model) if args.model else Detector()
-    off, on, times = run_detector(ds, frames, detector, args.score_threshold)
+    off, on, times = run_detector(
+        ds, frames, detector, args.score_threshold, jpeg_quality=args.jpeg
+    )
     gt = {f: ds.label(f) for f in frames}
     report_off, report_on = evaluate_kitti(gt, off, frames), evaluate_kitti(gt, on, frames)
     rendered_bias = size_bias(gt, off, frames)
@@ -332,11 +359,13 @@ def main(argv: list[str] | None = None) -> int:
     real = None
     if args.real:
         default = detector.score_threshold(PipelineOptions())
-        real = real_report(Path(args.real), detector, args.score_threshold, default)
+        real = real_report(
+            Path(args.real), detector, args.score_threshold, default, jpeg_quality=args.jpeg
+        )
         reals = [real]
         if real["depth_scale"] != 1.0:  # the same frames without the model's depth scale
             real["unadapted"] = real_report(
-                Path(args.real), detector, args.score_threshold, default, depth_scale=1.0
+                Path(args.real), detector, args.score_threshold, default, 1.0, args.jpeg
             )
             reals.append(real["unadapted"])
         print(f"\n## Rendered {args.split} beside real photographs (Car AP40 moderate)\n")
@@ -356,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
                     "frames": len(frames),
                     "split": args.split,
                     "score_threshold": args.score_threshold,
+                    "jpeg_quality": args.jpeg,
                     "refinement_off": report_off,
                     "refinement_on": report_on,
                     "by_pair_count": {

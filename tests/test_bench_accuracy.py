@@ -89,3 +89,21 @@ def test_real_report_gives_recall_and_false_positives_at_the_default_threshold(t
 def _ap_cells() -> dict:
     cell = {"AP40": [1.0, 2.0, 3.0]}
     return {"strict": {"bbox": cell, "3d": cell}, "loose": {"bev": cell, "3d": cell}}
+
+
+def test_jpeg_round_trip_is_the_frame_a_camera_would_upload(tmp_path):
+    """--jpeg Q: the frame comes back the same size, close to the original, and closer at a
+    higher quality; without Q it is the file's own pixels."""
+    from bench.accuracy import load_image
+
+    rng = np.random.default_rng(0)
+    smooth = cv2.GaussianBlur(rng.integers(0, 255, (96, 160, 3), dtype=np.uint8), (9, 9), 3)
+    path = tmp_path / "frame.png"
+    cv2.imwrite(str(path), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
+    np.testing.assert_array_equal(load_image(path), smooth)
+    errors = []
+    for quality in (50, 95):
+        image = load_image(path, quality)
+        assert image.shape == smooth.shape and image.dtype == np.uint8
+        errors.append(np.abs(image.astype(int) - smooth).mean())
+    assert 0 < errors[1] < errors[0] < 8
