@@ -32,14 +32,18 @@ from monopair.pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
 SPLITS = ("configs/splits/val_calib.txt", "configs/splits/val_eval.txt")
 
 
-def rescored(detections: Detections, strength: float, confidence: float, reference: float):
+def rescored(
+    detections: Detections, strength: float, confidence: float, reference: float | None
+) -> Detections:
     """``detections`` with each refined object's score times exp(strength x confidence x
-    (sigma_depth - posterior z sigma) / reference); unrefined ones as they are."""
+    (sigma_depth - posterior z sigma) / reference); unrefined ones as they are. ``reference``
+    None: each object's own depth, as the score's relative form has it."""
     posterior = detections.sigma_location[:, 2]
     refined = detections.refined & np.isfinite(posterior)
     change = np.where(refined, detections.sigma_depth - np.where(refined, posterior, 0.0), 0.0)
+    scale = detections.depth if reference is None else reference
     return replace(
-        detections, score=detections.score * np.exp(strength * confidence * change / reference)
+        detections, score=detections.score * np.exp(strength * confidence * change / scale)
     )
 
 
@@ -51,9 +55,10 @@ class RescoringDetector(Detector):
     def refine(self, detections, pairs, calib):  # type: ignore[no-untyped-def]
         detections, summary = super().refine(detections, pairs, calib)
         info = self.model.info
-        reference = info.depth_reference or 20.0
         if self.strength and len(detections):
-            detections = rescored(detections, self.strength, info.depth_confidence, reference)
+            detections = rescored(
+                detections, self.strength, info.depth_confidence, info.depth_reference
+            )
         return detections, summary
 
 

@@ -21,3 +21,5 @@ def test_rescoring_uses_the_posterior_depth_sigma_of_refined_objects_only():
     # the score exp(-2.5 sigma / 20) would have had with sigma 1.0 instead of 2.0
     np.testing.assert_allclose(out.score, [0.5 * np.exp(2.5 * 1.0 / 20.0), 0.4, 0.3])
     np.testing.assert_array_equal(rescored(detections, 0.0, 2.5, 20.0).score, detections.score)
+    # the relative form (no reference): against each object's own depth, 20 m here
+    np.testing.assert_allclose(rescored(detections, 1.0, 2.5, None).score, out.score)
