@@ -59,8 +59,7 @@ class Formulation(StrEnum):
 class PairGraph:
     """The graph: V vertices (paired detections) and M edges (valid pair constraints)."""
 
-    P: FloatArray  # (3, 4) camera
-    camera: Backprojection  # P's eq. 2, as the solver evaluates it
+    camera: Backprojection  # the camera's eq. 2, as the solver evaluates it
     detection_index: IntArray  # (V,) which detection each vertex is
     observed: FloatArray  # (V, 3) network (u~, v~, z~)
     sigma_uv: FloatArray  # (V,) px
@@ -179,7 +178,6 @@ def build_graph(
     index = np.flatnonzero(paired)
     vertex_of = np.cumsum(paired) - 1  # detection -> vertex index
     return PairGraph(
-        P=np.array(P, dtype=np.float64),
         camera=camera,
         detection_index=index,
         observed=observed[index],
