@@ -322,7 +322,7 @@ def location_term(
     v and 1/sigma^z on z (``weight_power=2``: 1/sigma^2, inverse variance), as residuals
     (s - s~) sqrt(W) (the sign is flipped, which changes neither cost nor optimum), for
     ``PairDistanceCost(location=...)``."""
-    sigma = _stacked_sigma(sigma_uv, sigma_z)
+    sigma = vertex_sigma(sigma_uv, sigma_z).reshape(-1)
     return LocationTerm(
         np.array(observed, dtype=np.float64).reshape(-1), sigma ** (-0.5 * weight_power)
     )
@@ -335,11 +335,11 @@ def location_prior(
     vertex in the per-residual formulation): covariance diag(sigma^weight_power), residual
     A (x - b) with A = chol(diag(sigma^-weight_power)), Jacobian A."""
     mean = np.asarray(observed, dtype=np.float64).reshape(-1)
-    sigma = _stacked_sigma(sigma_uv, sigma_z)
+    sigma = vertex_sigma(sigma_uv, sigma_z).reshape(-1)
     return pyceres.factors.NormalPrior(mean, np.diag(sigma**weight_power))
 
 
-def _stacked_sigma(sigma_uv: ArrayLike, sigma_z: ArrayLike) -> FloatArray:
-    """(sigma_uv, sigma_uv, sigma_z) of each vertex, flattened (3V,)."""
+def vertex_sigma(sigma_uv: ArrayLike, sigma_z: ArrayLike) -> FloatArray:
+    """(sigma_uv, sigma_uv, sigma_z) of each vertex (V, 3): the sigma of its (u, v, z)."""
     uv = np.asarray(sigma_uv, np.float64).reshape(-1)
-    return np.stack([uv, uv, np.asarray(sigma_z, np.float64).reshape(-1)], axis=1).reshape(-1)
+    return np.stack([uv, uv, np.asarray(sigma_z, np.float64).reshape(-1)], axis=1)

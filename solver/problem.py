@@ -27,6 +27,7 @@ from .costs import (
     pair_geometry,
     pair_jacobian,
     pair_residuals,
+    vertex_sigma,
 )
 
 FloatArray = NDArray[np.float64]
@@ -164,7 +165,7 @@ def build_graph(
     camera = backprojection(P)
     keep, at_observed = valid, None
     if gate_chi2 is not None and valid.any():
-        variance = np.stack([sigma_uv, sigma_uv, sigma_z], axis=1) ** 2
+        variance = vertex_sigma(sigma_uv, sigma_z) ** 2
         plausible, at_valid = gate_pairs(
             camera, observed, variance, i[valid], j[valid], distance[valid], sigma_k[valid],
             gate_chi2,
@@ -381,7 +382,7 @@ def posterior_covariance(
     by_vertex[rows, :, graph.edge_j] = pair_jacobian_blocks[1]
     J = by_vertex.reshape(3 * M, 3 * V)
     information = J.T @ (J / graph.sigma_k.reshape(-1, 1) ** 2)
-    prior_variance = np.stack([graph.sigma_uv, graph.sigma_uv, graph.sigma_z], axis=1) ** 2
+    prior_variance = vertex_sigma(graph.sigma_uv, graph.sigma_z) ** 2
     information.reshape(-1)[:: 3 * V + 1] += 1.0 / prior_variance.reshape(-1)  # the diagonal
     full = np.linalg.inv(information)
     blocks = full.reshape(V, 3, V, 3)[np.arange(V), :, np.arange(V)]  # (V, 3, 3)
