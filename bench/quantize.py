@@ -13,6 +13,10 @@
    and the activations and the in-graph peak extraction after it stay fp32: depth, sizes
    and offsets are regressions whose 8-bit output steps would be visible in the 3D boxes,
    and a quantised heatmap would make ties for the 3x3 max-pool.
+3. ``factor_fused_heads`` (``--head-rank R``, before int8): the fused 3x3 conv, most of the
+   network's multiply-adds, becomes a 3x3 conv to R channels and a 1x1 back, keeping the
+   top R principal components of its output on the calibration frames. Not exact: whether
+   it is good enough is measured like int8 (docs/performance.md).
 
 Both outputs keep the input's names, metadata and layout, so ``OnnxModel`` loads them like
 the fp32 export. Whether int8 is good enough is decided by ``bench.accuracy`` (docs/performance.md).
@@ -24,7 +28,7 @@ import argparse
 import json
 import re
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -39,6 +43,7 @@ from models.preprocess import letterbox_affine, to_network_input
 from models.runtime import OnnxModel
 
 TOP_LEVEL = re.compile(r"/[^/]+")  # node names of DeployModel's own ops (/Add_3, /Slice)
+FUSED = "/heads_fused"  # fuse_heads' node and tensor prefix
 
 
 @dataclass(frozen=True)
@@ -141,7 +146,7 @@ def fuse_heads(model: onnx.ModelProto, pointwise_as_matmul: bool = False) -> onn
         r, c = r + n_out, c + n_mid
     b1 = np.concatenate([b for _, b in lasts])
 
-    prefix = "/heads_fused"
+    prefix = FUSED
     names = {
         "w3": f"{prefix}/conv.weight",
         "b3": f"{prefix}/conv.bias",
@@ -246,6 +251,126 @@ def fuse_heads(model: onnx.ModelProto, pointwise_as_matmul: bool = False) -> onn
     return fused
 
 
+@dataclass(frozen=True)
+class ConvStatistics:
+    """Per-channel mean and covariance of a conv's output over calibration pixels."""
+
+    mean: NDArray[np.float64]  # (C,)
+    covariance: NDArray[np.float64]  # (C, C)
+    pixels: int
+
+
+def fused_conv_statistics(
+    fused: onnx.ModelProto, batches: Iterable[NDArray[np.uint8]]
+) -> ConvStatistics:
+    """``ConvStatistics`` of the fused heads' kxk conv output (before its ReLU), over every
+    pixel and batch entry (the flip test's mirror too) of ``batches``."""
+    import onnxruntime as ort
+
+    probe = onnx.ModelProto()
+    probe.CopyFrom(fused)
+    output = f"{FUSED}/conv_output"
+    probe.graph.output.append(helper.make_tensor_value_info(output, onnx.TensorProto.FLOAT, None))
+    session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
+    input_name = session.get_inputs()[0].name
+    total = second = None
+    pixels = 0
+    for batch in batches:
+        (y,) = session.run([output], {input_name: batch})
+        y = np.moveaxis(y, 1, 0).reshape(y.shape[1], -1).astype(np.float64)
+        total = y.sum(1) if total is None else total + y.sum(1)
+        second = y @ y.T if second is None else second + y @ y.T
+        pixels += y.shape[1]
+    if total is None or second is None:
+        raise ValueError("no calibration batches for the heads' statistics")
+    mean = total / pixels
+    return ConvStatistics(mean, second / pixels - np.outer(mean, mean), pixels)
+
+
+def factor_fused_heads(
+    fused: onnx.ModelProto, rank: int, statistics: ConvStatistics, seed: int = 0
+) -> tuple[onnx.ModelProto, float]:
+    """A copy of ``fused`` whose heads' kxk conv (C outputs) is a kxk conv to ``rank``
+    channels followed by a 1x1 conv back to C, and the share of the output variance kept.
+
+    The pair keeps the top ``rank`` principal components of the conv's output on the
+    statistics' pixels, the best rank-``rank`` approximation in the mean-square sense:
+    y' = mean + E P^T (y - mean). The components are whitened and then mixed by a fixed
+    random rotation, so that each of the ``rank`` channels has unit variance and carries a
+    share of every component: int8's per-tensor activation scales and per-channel weight
+    scales then see even ranges (unwhitened, the small components drown in the largest's
+    quantisation step). Exact at ``rank`` = C. Cost per pixel: k^2 Cin rank + rank C
+    against k^2 Cin C."""
+    model = onnx.ModelProto()
+    model.CopyFrom(fused)
+    graph = model.graph
+    conv = next((n for n in graph.node if n.name == f"{FUSED}/conv"), None)
+    if conv is None:
+        raise ValueError("no fused heads in the graph: fuse_heads first")
+    init = {i.name: i for i in graph.initializer}
+    weight = numpy_helper.to_array(init[conv.input[1]]).astype(np.float64)
+    bias = numpy_helper.to_array(init[conv.input[2]]).astype(np.float64)
+    channels = weight.shape[0]
+    if not 1 <= rank <= channels:
+        raise ValueError(f"head rank {rank} outside 1..{channels} (the heads' channels)")
+    if statistics.mean.shape != (channels,):
+        raise ValueError(
+            f"statistics of {len(statistics.mean)} channels for a {channels}-channel conv"
+        )
+    variances, vectors = np.linalg.eigh(statistics.covariance)
+    order = np.argsort(variances)[::-1][:rank]
+    basis = vectors[:, order]  # (C, rank), orthonormal
+    spread = np.sqrt(np.maximum(variances[order], max(variances.max(), 1e-30) * 1e-12))
+    rotation, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((rank, rank)))
+    project = (basis / spread) @ rotation  # (C, rank): P
+    expand = (basis * spread) @ rotation  # (C, rank): E, E P^T = basis basis^T
+    reduce_weight = np.einsum("cr,cikl->rikl", project, weight)
+    reduce_bias = project.T @ (bias - statistics.mean)
+    kept = float(np.clip(variances[order].sum() / max(variances.sum(), 1e-30), 0.0, 1.0))
+
+    names = {
+        "rw": f"{FUSED}/reduce.weight",
+        "rb": f"{FUSED}/reduce.bias",
+        "ew": f"{FUSED}/expand.weight",
+        "eb": f"{FUSED}/expand.bias",
+    }
+    arrays = {
+        "rw": reduce_weight,
+        "rb": reduce_bias,
+        "ew": expand[:, :, None, None],
+        "eb": statistics.mean,
+    }
+    for name in conv.input[1:]:
+        graph.initializer.remove(init[name])
+    graph.initializer.extend(
+        numpy_helper.from_array(arrays[k].astype(np.float32), names[k]) for k in names
+    )
+    position = list(graph.node).index(conv)
+    graph.node.remove(conv)
+    graph.node.insert(
+        position,
+        helper.make_node(
+            "Conv",
+            [f"{FUSED}/reduce_output", names["ew"], names["eb"]],
+            list(conv.output),
+            name=f"{FUSED}/expand",
+            kernel_shape=[1, 1],
+        ),
+    )
+    graph.node.insert(
+        position,
+        helper.make_node(
+            "Conv",
+            [conv.input[0], names["rw"], names["rb"]],
+            [f"{FUSED}/reduce_output"],
+            name=f"{FUSED}/reduce",
+            **_attrs(conv),
+        ),
+    )
+    onnx.checker.check_model(model)
+    return model, kept
+
+
 def final_head_convs(model: onnx.ModelProto) -> list[str]:
     """Names of the unfused heads' last convs (their outputs are the branch regressions)."""
     return [c.last.name for c in find_head_chains(model.graph)]
@@ -271,6 +396,7 @@ def quantize_int8(
     calibrate_method: str = "minmax",
     fuse: bool = True,
     keep_fp32: Sequence[str] = (),
+    head_rank: int | None = None,
 ) -> None:
     """Static QDQ int8 of the fp32 export ``fp32_path``, calibrated on ``image_paths``.
 
@@ -278,7 +404,11 @@ def quantize_int8(
     GEMM with float output (``fuse_heads(pointwise_as_matmul=True)``); without, each head's
     last conv stays fp32. Either way nothing after the heads' last layer is quantised (nor the
     graph's own ops before the network).
-    Nodes whose names match a regular expression of ``keep_fp32`` stay fp32 too."""
+    Nodes whose names match a regular expression of ``keep_fp32`` stay fp32 too.
+    ``head_rank`` factors the fused heads' conv to that rank first (``factor_fused_heads``,
+    its statistics from the same calibration frames); it needs ``fuse``."""
+    if head_rank is not None and not fuse:
+        raise ValueError("head_rank factors the fused heads: it needs fuse=True")
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -311,13 +441,19 @@ def quantize_int8(
     with tempfile.TemporaryDirectory() as tmp:
         graph = Path(tmp) / "graph.onnx"
         prepared = Path(tmp) / "prepared.onnx"
+        factored: dict[str, Any] | None = None
         if fuse:
-            onnx.save(fuse_heads(source, pointwise_as_matmul=True), str(graph))
+            fused = fuse_heads(source, pointwise_as_matmul=True)
+            if head_rank is not None:
+                statistics = fused_conv_statistics(fused, calibration_batches(image_paths, size))
+                fused, kept = factor_fused_heads(fused, head_rank, statistics)
+                factored = {"rank": head_rank, "variance_kept": round(kept, 6)}
+            onnx.save(fused, str(graph))
             # MatMul (+ Add, which the pre-processing folds into a Gemm) reads the uint8
             # ReLU output and int8 weights but its float output is never re-quantised
             op_types += ["MatMul", "Gemm"]
             extra["OpTypesToExcludeOutputQuantization"] = ["MatMul", "Gemm"]
-            exclude = ["/heads_fused/last_bias"]
+            exclude = [f"{FUSED}/last_bias"]
         else:
             onnx.save(source, str(graph))
             exclude = final_head_convs(source)
@@ -363,6 +499,7 @@ def quantize_int8(
                 "fused_heads": fuse,
                 "calibration": {"method": calibrate_method, "frames": len(image_paths)},
                 "kept_fp32": list(keep_fp32),
+                "factored_heads": factored,
             }
         ),
     }
@@ -455,6 +592,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="leave nodes whose name matches fp32 (repeatable), e.g. '_depthwise_conv'",
     )
     parser.add_argument(
+        "--head-rank",
+        type=int,
+        default=None,
+        metavar="R",
+        help="factor the fused heads' conv to rank R before int8 (factor_fused_heads)",
+    )
+    parser.add_argument(
         "--verdict",
         nargs=2,
         metavar=("FP32_JSON", "INT8_JSON"),
@@ -494,7 +638,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.out_int8:
         images = split_images(Path(args.data), args.split, args.frames)
         quantize_int8(
-            args.model, args.out_int8, images, args.method, not args.no_fuse, args.keep_fp32
+            args.model,
+            args.out_int8,
+            images,
+            args.method,
+            not args.no_fuse,
+            args.keep_fp32,
+            args.head_rank,
         )
         err = output_agreement(reference, OnnxModel(args.out_int8), check)
         print(f"wrote {args.out_int8} ({len(images)} calibration frames, {args.method})")

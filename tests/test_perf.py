@@ -31,8 +31,10 @@ from bench.quantize import (  # noqa: E402
     BranchAgreement,
     accuracy_verdict,
     calibration_batches,
+    factor_fused_heads,
     find_head_chains,
     fuse_heads,
+    fused_conv_statistics,
     output_agreement,
     quantize_int8,
 )
@@ -163,6 +165,71 @@ def test_fuse_heads_refuses_a_graph_without_a_group_of_heads():
             fuse_heads(_plain_graph(head))
 
 
+def _conv_output(model: onnx.ModelProto, batch: np.ndarray) -> np.ndarray:
+    """The fused heads' kxk conv output (C, pixels) of ``model`` on ``batch``."""
+    import onnxruntime as ort
+
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    name = "/heads_fused/conv_output"
+    probe.graph.output.append(helper.make_tensor_value_info(name, TensorProto.FLOAT, None))
+    session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
+    (y,) = session.run([name], {session.get_inputs()[0].name: batch})
+    return np.moveaxis(y, 1, 0).reshape(y.shape[1], -1).astype(np.float64)
+
+
+def test_factored_heads_keep_the_principal_components_of_the_fused_conv(tiny_model):
+    """factor_fused_heads: at full rank the model is the fused one; below it, the conv's
+    output loses exactly the variance of the dropped principal components, and each of the
+    reduced channels has unit variance (what lets int8 quantise them evenly)."""
+    reference = OnnxModel(tiny_model)
+    fused = fuse_heads(onnx.load(str(tiny_model)))
+    batches = _batches(reference, 6, seed=3)
+    stats = fused_conv_statistics(fused, batches)
+    channels = len(stats.mean)
+    assert channels == 11 * 4 and stats.pixels == 6 * 8 * 24
+
+    full, kept = factor_fused_heads(fused, channels, stats)
+    assert kept == pytest.approx(1.0)
+    for batch in batches[:2]:
+        np.testing.assert_allclose(
+            _conv_output(full, batch), _conv_output(fused, batch), rtol=1e-4, atol=1e-4
+        )
+
+    rank = 12
+    low, kept = factor_fused_heads(fused, rank, stats)
+    variances = np.sort(np.linalg.eigvalsh(stats.covariance))[::-1]
+    assert kept == pytest.approx(variances[:rank].sum() / variances.sum(), rel=1e-6)
+    y = np.concatenate([_conv_output(fused, b) for b in batches], axis=1)
+    y_low = np.concatenate([_conv_output(low, b) for b in batches], axis=1)
+    lost = ((y - y_low) ** 2).sum(0).mean()
+    assert lost == pytest.approx(variances[rank:].sum(), rel=1e-3)
+    reduce_node = next(n for n in low.graph.node if n.name == "/heads_fused/reduce")
+    reduced = onnx.ModelProto()
+    reduced.CopyFrom(low)
+    reduced.graph.output.append(
+        helper.make_tensor_value_info(reduce_node.output[0], TensorProto.FLOAT, None)
+    )
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(reduced.SerializeToString(), providers=["CPUExecutionProvider"])
+    z = np.concatenate(
+        [session.run([reduce_node.output[0]], {reference.input_name: b})[0] for b in batches]
+    )
+    z = np.moveaxis(z, 1, 0).reshape(rank, -1)
+    np.testing.assert_allclose(z.var(1), 1.0, rtol=1e-3)
+
+
+def test_factoring_refuses_a_rank_out_of_range_and_an_unfused_graph(tiny_model):
+    fused = fuse_heads(onnx.load(str(tiny_model)))
+    stats = fused_conv_statistics(fused, _batches(OnnxModel(tiny_model), 2))
+    for rank in (0, len(stats.mean) + 1):
+        with pytest.raises(ValueError, match="outside"):
+            factor_fused_heads(fused, rank, stats)
+    with pytest.raises(ValueError, match="fuse_heads first"):
+        factor_fused_heads(onnx.load(str(tiny_model)), 4, stats)
+
+
 # ----------------------------------------------------------------------------- int8
 
 
@@ -259,6 +326,29 @@ def test_int8_keeps_the_graphs_own_ops_float(tiny_flip_model, scene_images, tmp_
     batches = list(calibration_batches(scene_images, size))
     err = output_agreement(OnnxModel(tiny_flip_model), model, batches)
     assert max(_with_signal(err).values()) < 0.25
+
+
+def test_int8_of_factored_heads_quantises_both_convs_and_says_so(
+    tiny_model, scene_images, tmp_path
+):
+    int8_path = tmp_path / "int8_rank.onnx"
+    quantize_int8(tiny_model, int8_path, scene_images, head_rank=20)
+    model = OnnxModel(int8_path)
+    proto = onnx.load(str(int8_path))
+    producers = {o: n for n in proto.graph.node for o in n.output}
+    for name in ("/heads_fused/reduce", "/heads_fused/expand"):
+        conv = next(n for n in proto.graph.node if n.name == name)
+        assert producers[conv.input[1]].op_type == "DequantizeLinear", name  # int8 weights
+    meta = {p.key: p.value for p in proto.metadata_props}
+    factored = json.loads(meta["monopair.quantization"])["factored_heads"]
+    assert factored["rank"] == 20 and 0.5 < factored["variance_kept"] <= 1.0
+    size = (model.layout.input_width, model.layout.input_height)
+    err = output_agreement(
+        OnnxModel(tiny_model), model, list(calibration_batches(scene_images, size))
+    )
+    assert max(_with_signal(err).values()) < 0.25
+    with pytest.raises(ValueError, match="fuse"):
+        quantize_int8(tiny_model, tmp_path / "x.onnx", scene_images, fuse=False, head_rank=20)
 
 
 def test_int8_leaves_the_layers_it_is_told_to_keep_fp32(tiny_model, scene_images, tmp_path):
