@@ -15,7 +15,10 @@ row) and on ("MonoPair"), then evaluates with the official-rules evaluator:
   They get the model's depth scale (``monopair adapt-depth``), and are reported without it
   too; rendered frames are measured at ``RENDERED_DEPTH_SCALE``;
 - with ``--jpeg Q``, every frame (rendered and real) is first encoded as a JPEG of quality Q
-  and decoded by the service's decoder, as a camera's upload would arrive.
+  and decoded by the service's decoder, as a camera's upload would arrive;
+- with ``--scalar-pair-sigma``, the refinement solves with the paper's scalar sigma^k: each
+  pair's per-axis sigma^k replaced by their mean (``ScalarPairSigmaDetector``), the rest as
+  the model says: what the per-axis form buys in the solve, from one network.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -35,6 +39,7 @@ from kitti.evaluate import evaluate_kitti
 from kitti.io import KittiObject
 from kitti.iou import box2d_overlap_matrix
 from kitti.stats import PairStats
+from models.types import Calibration, Detections, PairConstraints
 from monopair.images import decode_image
 from monopair.pipeline import (
     RENDERED_DEPTH_SCALE,
@@ -42,8 +47,24 @@ from monopair.pipeline import (
     PipelineOptions,
     to_kitti_objects,
 )
+from solver.refine import RefineSummary
 
 PAIR_GROUPS = ((0, 1), (2, 4), (5, 8), (9, 10**6))
+
+
+class ScalarPairSigmaDetector(Detector):
+    """A ``Detector`` that refines with one sigma^k per pair, the mean of its per-axis ones:
+    the paper's scalar form, which a scalar head trained with the uncertainty-aware L1 would
+    approach (its optimum is the mean absolute error over the three axes)."""
+
+    def refine(
+        self, detections: Detections, pairs: PairConstraints, calib: Calibration
+    ) -> tuple[Detections, RefineSummary]:
+        if pairs.sigma.ndim == 2:
+            pairs = replace(pairs, sigma=pairs.sigma.mean(axis=1))
+        return super().refine(detections, pairs, calib)
+
+
 # Labels a detection of a class may overlap without being a false positive (the devkit's
 # neighbouring classes, plus DontCare regions).
 ALLOWED_OVERLAP = {
@@ -326,11 +347,17 @@ def main(argv: list[str] | None = None) -> int:
         metavar="Q",
         help="send every frame as a JPEG of quality Q",
     )
+    parser.add_argument(
+        "--scalar-pair-sigma",
+        action="store_true",
+        help="refine with one sigma^k per pair, the mean of its three (the paper's scalar form)",
+    )
     args = parser.parse_args(argv)
 
     ds = KittiDataset(Path(args.data))
     frames = ds.frames(args.split)[: args.limit] if args.limit else ds.frames(args.split)
-    detector = Detector(args.model) if args.model else Detector()
+    kind = ScalarPairSigmaDetector if args.scalar_pair_sigma else Detector
+    detector = kind(args.model) if args.model else kind()
     off, on, times = run_detector(
         ds, frames, detector, args.score_threshold, jpeg_quality=args.jpeg
     )
@@ -386,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
                     "split": args.split,
                     "score_threshold": args.score_threshold,
                     "jpeg_quality": args.jpeg,
+                    "scalar_pair_sigma": args.scalar_pair_sigma,
                     "refinement_off": report_off,
                     "refinement_on": report_on,
                     "by_pair_count": {

@@ -107,3 +107,45 @@ def test_jpeg_round_trip_is_the_frame_a_camera_would_upload(tmp_path):
         assert image.shape == smooth.shape and image.dtype == np.uint8
         errors.append(np.abs(image.astype(int) - smooth).mean())
     assert 0 < errors[1] < errors[0] < 8
+
+
+def test_scalar_pair_sigma_refines_with_the_mean_of_each_pairs_three(tmp_path):
+    """--scalar-pair-sigma: the solve gets one sigma^k per pair, the mean of its per-axis
+    ones, and nothing else changes; with per-axis sigma^k that differ the boxes move
+    differently."""
+    from dataclasses import replace
+
+    import pytest
+
+    from bench.accuracy import ScalarPairSigmaDetector
+    from kitti.dataset import KittiDataset
+    from models.runtime import DEFAULT_MODEL
+    from monopair.cli import main
+    from monopair.pipeline import Detector, PipelineOptions
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("default model not present")
+    root = tmp_path / "d"
+    assert main(["synth", str(root), "--frames", "4", "--seed", "7", "--workers", "1"]) == 0
+    ds = KittiDataset(root)
+    per_axis, scalar = Detector(DEFAULT_MODEL), ScalarPairSigmaDetector(DEFAULT_MODEL)
+    options = PipelineOptions(score_threshold=0.1, refine=False, pair_score_threshold=0.1)
+    refined = 0
+    for frame in ds.frames(None):
+        image = cv2.cvtColor(cv2.imread(str(ds.image_path(frame))), cv2.COLOR_BGR2RGB)
+        calib = ds.calib(frame).camera
+        found = per_axis.detect(image, calib, options)
+        pairs = found.pairs
+        if not len(pairs):
+            continue
+        assert pairs.sigma.shape == (len(pairs), 3)
+        got, _ = scalar.refine(found.detections, pairs, calib)
+        want, _ = per_axis.refine(
+            found.detections, replace(pairs, sigma=pairs.sigma.mean(1)), calib
+        )
+        np.testing.assert_array_equal(got.location, want.location)
+        own, _ = per_axis.refine(found.detections, pairs, calib)
+        if got.refined.any():
+            refined += 1
+            assert not np.allclose(got.location[got.refined], own.location[got.refined])
+    assert refined  # the frames had pairs to refine
