@@ -497,7 +497,9 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
     """``--refinement-only``: the refinement default measured again on ``--val-split`` with
     this file's own outputs, everything else the model records (sigma scales, score, solve)
     kept. For the int8 file of a calibrated fp32 export: it copies the fp32 file's verdict,
-    but its outputs differ, and so can the refinement's value."""
+    but its outputs differ, and so can the refinement's value. ``--choose-solve`` also chooses
+    the solve again on ``--train-split`` with this file's outputs (the solver may have changed
+    since the export's calibration) and refits the posterior location scale under it."""
     model = Path(args.model)
     detector = Detector(model)
     before = detector.model.info.refinement
@@ -513,35 +515,68 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
     )
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")
-    reports = {
-        refine: evaluate_val(val, options, refine=refine == "on") for refine in ("off", "on")
-    }
-    verdict = before | refinement_verdict(reports, len(val_ids))
+    entries: dict[str, str] = {}
+    verdict: dict[str, Any]
+    if args.choose_solve:  # the solve again, from this file's outputs on --train-split
+        train = Frames(detector, ds, _train_ids(ds, args), f"infer {args.train_split}")
+        scale = detector.model.info.sigma_scale
+        solve, gains = choose_solve(train, options, scale)
+        run = run_solve(train, val, options, solve, scale, evaluate_val(val, options, refine=False))
+        verdict = (
+            before
+            | run.verdict
+            | {
+                "weighting": solve.weighting.value,
+                "pair_sigma_factor": list(solve.pair_sigma_factor),
+                "car_gain_sum_by_solve_on_calibration_frames": gains,
+                "solve_chosen_on": "this file",
+            }
+        )
+        entries[f"{METADATA_PREFIX}sigma_scale"] = run.scale.to_json()
+        coverage = {k: v for k, v in run.ratios.coverage().items() if k.startswith("location")}
+        print(f"solve: {solve.name} (gain on the calibration frames by solve: {gains})")
+        print(f"posterior location scale {run.scale.location}, coverage on val: {coverage}")
+    else:
+        reports = {
+            refine: evaluate_val(val, options, refine=refine == "on") for refine in ("off", "on")
+        }
+        verdict = before | refinement_verdict(reports, len(val_ids))
+        coverage = None
     verdict["pair_score_threshold"] = options.pair_score_threshold
     # run again on a file it already re-measured, the calibrated file's verdict stays the one kept
     calibrated = before.get("calibrated_file_verdict") or {
         k: before.get(k) for k in ("default", "car_gain_sum")
     }
     verdict["calibrated_file_verdict"] = calibrated
-    write_metadata(
-        model,
-        Path(args.out or model),
-        {f"{METADATA_PREFIX}refinement": json.dumps(verdict, sort_keys=True)},
-    )
+    entries[f"{METADATA_PREFIX}refinement"] = json.dumps(verdict, sort_keys=True)
+    write_metadata(model, Path(args.out or model), entries)
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
     print(
         f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']};"
         f" the calibrated file's: {calibrated['default']}, {calibrated['car_gain_sum']})"
     )
     if args.json:
-        Path(args.json).write_text(json.dumps({"refinement": verdict}, indent=1))
+        report: dict[str, Any] = {"refinement": verdict}
+        if coverage is not None:
+            report |= {"sigma_scale": json.loads(entries[f"{METADATA_PREFIX}sigma_scale"])}
+            report["location_coverage_val"] = coverage
+        Path(args.json).write_text(json.dumps(report, indent=1))
     return 0
+
+
+def _train_ids(ds: KittiDataset, args: argparse.Namespace) -> list[str]:
+    """``--train-frames`` frames of ``--train-split``, drawn at random (seed 0), sorted."""
+    ids = ds.frames(args.train_split)
+    rng = np.random.default_rng(0)
+    return sorted(rng.choice(ids, min(args.train_frames, len(ids)), replace=False))
 
 
 def main(args: argparse.Namespace) -> int:
     """Handler of ``monopair calibrate``."""
     if args.refinement_only:
         return remeasure_refinement(args)
+    if args.choose_solve:
+        raise SystemExit("--choose-solve goes with --refinement-only")
     model = Path(args.model)
     detector = Detector(model)
     ds = KittiDataset(Path(args.data))
@@ -552,9 +587,7 @@ def main(args: argparse.Namespace) -> int:
         pair_score_threshold=0.0,
         depth_scale=RENDERED_DEPTH_SCALE,
     )
-    rng = np.random.default_rng(0)
-    train_ids = ds.frames(args.train_split)
-    train_ids = sorted(rng.choice(train_ids, min(args.train_frames, len(train_ids)), replace=False))
+    train_ids = _train_ids(ds, args)
     val_ids = ds.frames(args.val_split)[: args.val_frames]
     train = Frames(detector, ds, list(train_ids), f"infer {args.train_split}")
     val = Frames(detector, ds, val_ids, f"infer {args.val_split}")

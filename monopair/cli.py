@@ -248,6 +248,12 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         help="keep the recorded calibration; measure only the refinement default on --val-split "
         "(for the int8 file of a calibrated export)",
     )
+    p.add_argument(
+        "--choose-solve",
+        action="store_true",
+        help="with --refinement-only: choose the solve again on --train-split (and refit the "
+        "posterior location scale) from this file's outputs, then measure it on --val-split",
+    )
     p.set_defaults(handler=_lazy("monopair.calibrate:main"))
 
 

@@ -408,3 +408,39 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     write_metadata(DEFAULT_MODEL, bare, {f"{METADATA_PREFIX}refinement": "{}"})
     with pytest.raises(SystemExit, match="no calibration to keep"):
         main(["calibrate", str(bare), "--data", str(root), "--refinement-only"])
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not present")
+def test_refinement_only_can_choose_the_solve_again_from_the_files_own_outputs(tmp_path):
+    """--choose-solve: the solve that gains most on --train-split with this file's outputs is
+    recorded with every candidate's gain, the posterior location scale is refitted under it,
+    and the rest of the calibration (depth, offset and pair scales, score) is kept."""
+    pytest.importorskip("onnx")
+    from monopair.calibrate import solve_candidates
+    from monopair.cli import main
+    from monopair.pipeline import Detector
+
+    root = tmp_path / "d"
+    assert main(["synth", str(root), "--frames", "5", "--seed", "4", "--workers", "1"]) == 0
+    shipped = Detector(DEFAULT_MODEL).model.info
+    model = tmp_path / "int8.onnx"
+    args = ["calibrate", str(DEFAULT_MODEL), "--data", str(root), "--refinement-only"]
+    args += ["--choose-solve", "--train-split", "val", "--out", str(model)]
+    assert main([*args, "--json", str(tmp_path / "r.json")]) == 0
+    info = Detector(model).model.info
+    gains = info.refinement["car_gain_sum_by_solve_on_calibration_frames"]
+    names = [s.name for s in solve_candidates()]
+    assert set(gains) == set(names)  # the metadata sorts its keys
+    best = max(names, key=lambda n: gains[n])
+    chosen = next(s for s in solve_candidates() if s.name == best)
+    assert info.refinement["solve_chosen_on"] == "this file"
+    assert info.refine_weighting == chosen.weighting
+    assert tuple(info.refinement["pair_sigma_factor"]) == chosen.pair_sigma_factor
+    kept = ("depth", "offset_3d", "pair")
+    assert all(getattr(info.sigma_scale, k) == getattr(shipped.sigma_scale, k) for k in kept)
+    assert info.scoring == shipped.scoring
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert tuple(report["sigma_scale"]["location"]) == info.sigma_scale.location
+    assert set(report["location_coverage_val"]) == {f"location_sigma_{a}" for a in "xyz"}
+    with pytest.raises(SystemExit, match="goes with --refinement-only"):
+        main(["calibrate", str(DEFAULT_MODEL), "--data", str(root), "--choose-solve"])
