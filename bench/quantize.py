@@ -39,6 +39,7 @@ import onnx
 from numpy.typing import NDArray
 from onnx import helper, numpy_helper
 
+from models.layout import Layout
 from models.preprocess import letterbox_affine, to_network_input
 from models.runtime import OnnxModel
 
@@ -287,8 +288,28 @@ def fused_conv_statistics(
     return ConvStatistics(mean, second / pixels - np.outer(mean, mean), pixels)
 
 
+def head_channels(fused: onnx.ModelProto, layout: Layout) -> dict[str, NDArray[np.int64]]:
+    """The fused heads' conv output channels of each branch: the rows its columns of the
+    block-diagonal last layer read (``fuse_heads(pointwise_as_matmul=True)``)."""
+    values = constant_tensors(fused.graph)
+    last, sizes = values.get(f"{FUSED}/last.weight"), values.get(f"{FUSED}/split_sizes")
+    if last is None or sizes is None or last.ndim != 2:
+        raise ValueError("no fused heads with a MatMul last layer: fuse_heads first")
+    if [int(n) for n in sizes] != [b.channels for b in layout.branches]:
+        raise ValueError(f"the heads' outputs {list(sizes)} are not the layout's branches")
+    ends = np.cumsum(sizes)
+    return {
+        branch.name: np.flatnonzero(np.any(last[:, end - size : end] != 0, axis=1))
+        for branch, size, end in zip(layout.branches, sizes, ends, strict=True)
+    }
+
+
 def factor_fused_heads(
-    fused: onnx.ModelProto, rank: int, statistics: ConvStatistics, seed: int = 0
+    fused: onnx.ModelProto,
+    rank: int,
+    statistics: ConvStatistics,
+    exact_channels: Sequence[int] = (),
+    seed: int = 0,
 ) -> tuple[onnx.ModelProto, float]:
     """A copy of ``fused`` whose heads' kxk conv (C outputs) is a kxk conv to ``rank``
     channels followed by a 1x1 conv back to C, and the share of the output variance kept.
@@ -300,7 +321,12 @@ def factor_fused_heads(
     share of every component: int8's per-tensor activation scales and per-channel weight
     scales then see even ranges (unwhitened, the small components drown in the largest's
     quantisation step). Exact at ``rank`` = C. Cost per pixel: k^2 Cin rank + rank C
-    against k^2 Cin C."""
+    against k^2 Cin C.
+
+    ``exact_channels`` (e.g. ``head_channels``' of the heatmap and depth) stay one kxk conv
+    of their own, with their ReLU and their rows of the last layer; only the other channels
+    are factored (C above is then their number), on a second path whose last-layer output
+    is added to the first's before the bias."""
     model = onnx.ModelProto()
     model.CopyFrom(fused)
     graph = model.graph
@@ -310,22 +336,27 @@ def factor_fused_heads(
     init = {i.name: i for i in graph.initializer}
     weight = numpy_helper.to_array(init[conv.input[1]]).astype(np.float64)
     bias = numpy_helper.to_array(init[conv.input[2]]).astype(np.float64)
-    channels = weight.shape[0]
-    if not 1 <= rank <= channels:
-        raise ValueError(f"head rank {rank} outside 1..{channels} (the heads' channels)")
-    if statistics.mean.shape != (channels,):
+    if statistics.mean.shape != (weight.shape[0],):
         raise ValueError(
-            f"statistics of {len(statistics.mean)} channels for a {channels}-channel conv"
+            f"statistics of {len(statistics.mean)} channels for a {weight.shape[0]}-channel conv"
         )
-    variances, vectors = np.linalg.eigh(statistics.covariance)
+    exact = np.unique(np.asarray(exact_channels, dtype=np.int64))
+    if exact.size and (exact[0] < 0 or exact[-1] >= weight.shape[0]):
+        raise ValueError(f"exact channels outside 0..{weight.shape[0] - 1}")
+    factored = np.setdiff1d(np.arange(weight.shape[0]), exact)
+    channels = factored.size
+    if not 1 <= rank <= channels:
+        raise ValueError(f"head rank {rank} outside 1..{channels} (the factored channels)")
+    mean = statistics.mean[factored]
+    variances, vectors = np.linalg.eigh(statistics.covariance[np.ix_(factored, factored)])
     order = np.argsort(variances)[::-1][:rank]
     basis = vectors[:, order]  # (C, rank), orthonormal
     spread = np.sqrt(np.maximum(variances[order], max(variances.max(), 1e-30) * 1e-12))
     rotation, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((rank, rank)))
     project = (basis / spread) @ rotation  # (C, rank): P
     expand = (basis * spread) @ rotation  # (C, rank): E, E P^T = basis basis^T
-    reduce_weight = np.einsum("cr,cikl->rikl", project, weight)
-    reduce_bias = project.T @ (bias - statistics.mean)
+    reduce_weight = np.einsum("cr,cikl->rikl", project, weight[factored])
+    reduce_bias = project.T @ (bias[factored] - mean)
     kept = float(np.clip(variances[order].sum() / max(variances.sum(), 1e-30), 0.0, 1.0))
 
     names = {
@@ -338,37 +369,100 @@ def factor_fused_heads(
         "rw": reduce_weight,
         "rb": reduce_bias,
         "ew": expand[:, :, None, None],
-        "eb": statistics.mean,
+        "eb": mean,
     }
-    for name in conv.input[1:]:
-        graph.initializer.remove(init[name])
     graph.initializer.extend(
         numpy_helper.from_array(arrays[k].astype(np.float32), names[k]) for k in names
     )
     position = list(graph.node).index(conv)
-    graph.node.remove(conv)
-    graph.node.insert(
-        position,
-        helper.make_node(
-            "Conv",
-            [f"{FUSED}/reduce_output", names["ew"], names["eb"]],
-            list(conv.output),
-            name=f"{FUSED}/expand",
-            kernel_shape=[1, 1],
-        ),
+    reduce = helper.make_node(
+        "Conv",
+        [conv.input[0], names["rw"], names["rb"]],
+        [f"{FUSED}/reduce_output"],
+        name=f"{FUSED}/reduce",
+        **_attrs(conv),
     )
-    graph.node.insert(
-        position,
-        helper.make_node(
-            "Conv",
-            [conv.input[0], names["rw"], names["rb"]],
-            [f"{FUSED}/reduce_output"],
-            name=f"{FUSED}/reduce",
-            **_attrs(conv),
-        ),
-    )
+    if not exact.size:  # the pair replaces the conv, in front of the same ReLU
+        for name in conv.input[1:]:
+            graph.initializer.remove(init[name])
+        graph.node.remove(conv)
+        _insert(graph, position, [reduce, _expand_node(names, list(conv.output))])
+    else:
+        _split_heads(graph, conv, init, weight, bias, exact, factored)
+        _insert(graph, position, [reduce, _expand_node(names, [f"{FUSED}/fac_output"])])
     onnx.checker.check_model(model)
     return model, kept
+
+
+def _insert(graph: onnx.GraphProto, position: int, nodes: Sequence[onnx.NodeProto]) -> None:
+    for node in reversed(nodes):
+        graph.node.insert(position, node)
+
+
+def _expand_node(names: dict[str, str], outputs: list[str]) -> onnx.NodeProto:
+    return helper.make_node(
+        "Conv",
+        [f"{FUSED}/reduce_output", names["ew"], names["eb"]],
+        outputs,
+        name=f"{FUSED}/expand",
+        kernel_shape=[1, 1],
+    )
+
+
+def _split_heads(
+    graph: onnx.GraphProto,
+    conv: onnx.NodeProto,
+    init: dict[str, onnx.TensorProto],
+    weight: NDArray[np.float64],
+    bias: NDArray[np.float64],
+    exact: NDArray[np.int64],
+    factored: NDArray[np.int64],
+) -> None:
+    """``factor_fused_heads``' two paths: the fused conv and the last layer keep only the
+    ``exact`` channels, and the factored path's ReLU, layout change and last-layer rows
+    (its output ``/heads_fused/fac_output``, made by the caller) are added before the bias."""
+    nodes = {n.name: n for n in graph.node}
+    last, bias_add = nodes.get(f"{FUSED}/last"), nodes.get(f"{FUSED}/last_bias")
+    if last is None or bias_add is None or last.op_type != "MatMul":
+        raise ValueError(
+            "exact channels need the MatMul last layer: fuse_heads(pointwise_as_matmul=True)"
+        )
+    last_weight = numpy_helper.to_array(init[last.input[1]])
+    replaced = {
+        conv.input[1]: weight[exact].astype(np.float32),
+        conv.input[2]: bias[exact].astype(np.float32),
+        last.input[1]: last_weight[exact],
+    }
+    for name, value in replaced.items():
+        graph.initializer.remove(init[name])
+        graph.initializer.append(numpy_helper.from_array(value, name))
+    fac_last = f"{FUSED}/fac_last.weight"
+    graph.initializer.append(numpy_helper.from_array(last_weight[factored], fac_last))
+    summed = bias_add.input[0]
+    bias_add.input[0] = f"{FUSED}/sum_output"
+    path = [
+        helper.make_node(
+            "Relu", [f"{FUSED}/fac_output"], [f"{FUSED}/fac_relu"], name=f"{FUSED}/fac_relu"
+        ),
+        helper.make_node(
+            "Transpose",
+            [f"{FUSED}/fac_relu"],
+            [f"{FUSED}/fac_nhwc"],
+            name=f"{FUSED}/fac_to_nhwc",
+            perm=[0, 2, 3, 1],
+        ),
+        helper.make_node(
+            "MatMul",
+            [f"{FUSED}/fac_nhwc", fac_last],
+            [f"{FUSED}/fac_matmul"],
+            name=f"{FUSED}/fac_last",
+        ),
+        helper.make_node(
+            "Add", [summed, f"{FUSED}/fac_matmul"], [f"{FUSED}/sum_output"], name=f"{FUSED}/sum"
+        ),
+    ]
+    _insert(graph, list(graph.node).index(bias_add), path)
+    del graph.value_info[:]  # the shapes of the narrowed conv and last layer changed
 
 
 def final_head_convs(model: onnx.ModelProto) -> list[str]:
@@ -397,6 +491,7 @@ def quantize_int8(
     fuse: bool = True,
     keep_fp32: Sequence[str] = (),
     head_rank: int | None = None,
+    head_exact: Sequence[str] = (),
 ) -> None:
     """Static QDQ int8 of the fp32 export ``fp32_path``, calibrated on ``image_paths``.
 
@@ -406,7 +501,8 @@ def quantize_int8(
     graph's own ops before the network).
     Nodes whose names match a regular expression of ``keep_fp32`` stay fp32 too.
     ``head_rank`` factors the fused heads' conv to that rank first (``factor_fused_heads``,
-    its statistics from the same calibration frames); it needs ``fuse``."""
+    its statistics from the same calibration frames), leaving the channels of the branches
+    named in ``head_exact`` exact; it needs ``fuse``."""
     if head_rank is not None and not fuse:
         raise ValueError("head_rank factors the fused heads: it needs fuse=True")
     from onnxruntime.quantization import (
@@ -446,14 +542,23 @@ def quantize_int8(
             fused = fuse_heads(source, pointwise_as_matmul=True)
             if head_rank is not None:
                 statistics = fused_conv_statistics(fused, calibration_batches(image_paths, size))
-                fused, kept = factor_fused_heads(fused, head_rank, statistics)
-                factored = {"rank": head_rank, "variance_kept": round(kept, 6)}
+                by_branch = head_channels(fused, layout)
+                unknown = sorted(set(head_exact) - set(by_branch))
+                if unknown:
+                    raise ValueError(f"no branch {unknown} among {sorted(by_branch)}")
+                exact = [int(c) for name in head_exact for c in by_branch[name]]
+                fused, kept = factor_fused_heads(fused, head_rank, statistics, exact)
+                factored = {
+                    "rank": head_rank,
+                    "exact_branches": list(head_exact),
+                    "variance_kept": round(kept, 6),
+                }
             onnx.save(fused, str(graph))
             # MatMul (+ Add, which the pre-processing folds into a Gemm) reads the uint8
             # ReLU output and int8 weights but its float output is never re-quantised
             op_types += ["MatMul", "Gemm"]
             extra["OpTypesToExcludeOutputQuantization"] = ["MatMul", "Gemm"]
-            exclude = [f"{FUSED}/last_bias"]
+            exclude = [f"{FUSED}/last_bias", f"{FUSED}/sum"]
         else:
             onnx.save(source, str(graph))
             exclude = final_head_convs(source)
@@ -599,6 +704,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="factor the fused heads' conv to rank R before int8 (factor_fused_heads)",
     )
     parser.add_argument(
+        "--head-exact",
+        action="append",
+        default=[],
+        metavar="BRANCH",
+        help="with --head-rank: leave this branch's channels unfactored (repeatable)",
+    )
+    parser.add_argument(
         "--verdict",
         nargs=2,
         metavar=("FP32_JSON", "INT8_JSON"),
@@ -645,6 +757,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             not args.no_fuse,
             args.keep_fp32,
             args.head_rank,
+            args.head_exact,
         )
         err = output_agreement(reference, OnnxModel(args.out_int8), check)
         print(f"wrote {args.out_int8} ({len(images)} calibration frames, {args.method})")

@@ -35,6 +35,7 @@ from bench.quantize import (  # noqa: E402
     find_head_chains,
     fuse_heads,
     fused_conv_statistics,
+    head_channels,
     output_agreement,
     quantize_int8,
 )
@@ -220,6 +221,38 @@ def test_factored_heads_keep_the_principal_components_of_the_fused_conv(tiny_mod
     np.testing.assert_allclose(z.var(1), 1.0, rtol=1e-3)
 
 
+def test_exact_branches_keep_their_outputs_when_the_rest_is_factored(tiny_model, tmp_path):
+    """``exact_channels``: those branches' outputs stay the fused model's at any rank of the
+    rest, and at the rest's full rank every branch does."""
+    reference = OnnxModel(tiny_model)
+    fused = fuse_heads(onnx.load(str(tiny_model)), pointwise_as_matmul=True)
+    channels = head_channels(fused, reference.layout)
+    assert list(channels) == [b.name for b in reference.layout.branches]
+    assert sorted(np.concatenate(list(channels.values())).tolist()) == list(range(44))
+    batches = _batches(reference, 6, seed=4)
+    stats = fused_conv_statistics(fused, batches)
+    exact = np.concatenate([channels["heatmap"], channels["depth"]])
+    paths = {}
+    for rank in (4, 44 - len(exact)):
+        model, _ = factor_fused_heads(fused, rank, stats, exact)
+        paths[rank] = tmp_path / f"exact_{rank}.onnx"
+        onnx.save(model, str(paths[rank]))
+    fused_path = tmp_path / "fused.onnx"
+    onnx.save(fused, str(fused_path))
+    want = OnnxModel(fused_path).run(batches[0])
+    low, full = (OnnxModel(paths[r]).run(batches[0]) for r in sorted(paths))
+    def error(name: str) -> float:
+        return float(np.max(np.abs(low[name].astype(np.float64) - want[name])))
+
+    kept_error = max(error("heatmap"), error("depth"))
+    factored_error = max(error(b.name) for b in reference.layout.branches)
+    assert kept_error <= 1e-6 and factored_error > 100 * max(kept_error, 1e-9)
+    for branch in reference.layout.branches:
+        np.testing.assert_allclose(
+            full[branch.name], want[branch.name], rtol=1e-4, atol=1e-4, err_msg=branch.name
+        )
+
+
 def test_factoring_refuses_a_rank_out_of_range_and_an_unfused_graph(tiny_model):
     fused = fuse_heads(onnx.load(str(tiny_model)))
     stats = fused_conv_statistics(fused, _batches(OnnxModel(tiny_model), 2))
@@ -332,16 +365,19 @@ def test_int8_of_factored_heads_quantises_both_convs_and_says_so(
     tiny_model, scene_images, tmp_path
 ):
     int8_path = tmp_path / "int8_rank.onnx"
-    quantize_int8(tiny_model, int8_path, scene_images, head_rank=20)
+    quantize_int8(tiny_model, int8_path, scene_images, head_rank=20, head_exact=["depth"])
     model = OnnxModel(int8_path)
     proto = onnx.load(str(int8_path))
     producers = {o: n for n in proto.graph.node for o in n.output}
-    for name in ("/heads_fused/reduce", "/heads_fused/expand"):
+    for name in ("/heads_fused/conv", "/heads_fused/reduce", "/heads_fused/expand"):
         conv = next(n for n in proto.graph.node if n.name == name)
         assert producers[conv.input[1]].op_type == "DequantizeLinear", name  # int8 weights
+    total = next(n for n in proto.graph.node if n.name == "/heads_fused/sum")
+    assert all(producers[i].op_type != "DequantizeLinear" for i in total.input)  # float sum
     meta = {p.key: p.value for p in proto.metadata_props}
     factored = json.loads(meta["monopair.quantization"])["factored_heads"]
-    assert factored["rank"] == 20 and 0.5 < factored["variance_kept"] <= 1.0
+    assert factored["rank"] == 20 and factored["exact_branches"] == ["depth"]
+    assert 0.5 < factored["variance_kept"] <= 1.0
     size = (model.layout.input_width, model.layout.input_height)
     err = output_agreement(
         OnnxModel(tiny_model), model, list(calibration_batches(scene_images, size))
@@ -349,6 +385,8 @@ def test_int8_of_factored_heads_quantises_both_convs_and_says_so(
     assert max(_with_signal(err).values()) < 0.25
     with pytest.raises(ValueError, match="fuse"):
         quantize_int8(tiny_model, tmp_path / "x.onnx", scene_images, fuse=False, head_rank=20)
+    with pytest.raises(ValueError, match="no branch"):
+        quantize_int8(tiny_model, tmp_path / "x.onnx", scene_images, head_rank=8, head_exact=["x"])
 
 
 def test_int8_leaves_the_layers_it_is_told_to_keep_fp32(tiny_model, scene_images, tmp_path):
