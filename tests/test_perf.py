@@ -241,6 +241,7 @@ def test_exact_branches_keep_their_outputs_when_the_rest_is_factored(tiny_model,
     onnx.save(fused, str(fused_path))
     want = OnnxModel(fused_path).run(batches[0])
     low, full = (OnnxModel(paths[r]).run(batches[0]) for r in sorted(paths))
+
     def error(name: str) -> float:
         return float(np.max(np.abs(low[name].astype(np.float64) - want[name])))
 
