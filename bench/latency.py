@@ -234,10 +234,14 @@ def tensor_shapes(model: onnx.ModelProto, names: Sequence[str]) -> dict[str, lis
 
 
 def conv_flops(model: onnx.ModelProto) -> int:
-    """FLOPs (2 x multiply-adds) of the Conv / ConvTranspose / MatMul / Gemm nodes at batch 1."""
+    """FLOPs (2 x multiply-adds) of the Conv / ConvTranspose / MatMul / Gemm nodes at batch 1;
+    a QDQ int8 graph's weights are read through their DequantizeLinear."""
     counted = ("Conv", "ConvTranspose", "MatMul", "Gemm")
     nodes = [n for n in model.graph.node if n.op_type in counted]
     weights = {i.name: list(i.dims) for i in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "DequantizeLinear" and node.input[0] in weights:
+            weights[node.output[0]] = weights[node.input[0]]
     shapes = tensor_shapes(model, sorted({t for n in nodes for t in (n.input[0], n.output[0])}))
     shapes.update(weights)
     macs = 0

@@ -448,6 +448,15 @@ def test_conv_flops_counts_multiply_adds_of_every_conv():
     assert conv_flops(model) == 2 * (16 * 16 * 4 * 3 * 9 + 16 * 16 * 2 * 4)
 
 
+def test_conv_flops_of_an_int8_file_are_its_fused_fp32_graphs(tiny_model, scene_images, tmp_path):
+    """bench.latency --model may be the int8 file: its convs' weights come through
+    DequantizeLinear, and it counts what the fused fp32 graph it was quantised from counts."""
+    int8_path = tmp_path / "int8_flops.onnx"
+    quantize_int8(tiny_model, int8_path, scene_images)
+    fused = fuse_heads(onnx.load(str(tiny_model)), pointwise_as_matmul=True)
+    assert conv_flops(onnx.load(str(int8_path))) == conv_flops(fused) > 0
+
+
 def test_conv_flops_sees_through_computed_pads():
     """EfficientNet's exported 'same' padding computes its pads at run time: static shape
     inference leaves the conv's output size unknown, which once counted as 0 FLOPs."""
