@@ -166,19 +166,7 @@ def fuse_heads(model: onnx.ModelProto, pointwise_as_matmul: bool = False) -> onn
             numpy_helper.from_array(b1, names["b1"]),
         ]
         pointwise = [
-            helper.make_node(
-                "Transpose",
-                [f"{prefix}/relu_output"],
-                [f"{prefix}/relu_nhwc"],
-                name=f"{prefix}/to_nhwc",
-                perm=[0, 2, 3, 1],
-            ),
-            helper.make_node(
-                "MatMul",
-                [f"{prefix}/relu_nhwc", names["w1"]],
-                [f"{prefix}/last_matmul"],
-                name=f"{prefix}/last",
-            ),
+            *_channels_last_matmul(f"{prefix}/relu_output", names["w1"], ""),
             helper.make_node(
                 "Add",
                 [f"{prefix}/last_matmul", names["b1"]],
@@ -444,25 +432,31 @@ def _split_heads(
         helper.make_node(
             "Relu", [f"{FUSED}/fac_output"], [f"{FUSED}/fac_relu"], name=f"{FUSED}/fac_relu"
         ),
+        *_channels_last_matmul(f"{FUSED}/fac_relu", fac_last, "fac_"),
         helper.make_node(
-            "Transpose",
-            [f"{FUSED}/fac_relu"],
-            [f"{FUSED}/fac_nhwc"],
-            name=f"{FUSED}/fac_to_nhwc",
-            perm=[0, 2, 3, 1],
-        ),
-        helper.make_node(
-            "MatMul",
-            [f"{FUSED}/fac_nhwc", fac_last],
-            [f"{FUSED}/fac_matmul"],
-            name=f"{FUSED}/fac_last",
-        ),
-        helper.make_node(
-            "Add", [summed, f"{FUSED}/fac_matmul"], [f"{FUSED}/sum_output"], name=f"{FUSED}/sum"
+            "Add",
+            [summed, f"{FUSED}/fac_last_matmul"],
+            [f"{FUSED}/sum_output"],
+            name=f"{FUSED}/sum",
         ),
     ]
     _insert(graph, list(graph.node).index(bias_add), path)
     del graph.value_info[:]  # the shapes of the narrowed conv and last layer changed
+
+
+def _channels_last_matmul(source: str, weight: str, stem: str) -> list[onnx.NodeProto]:
+    """The heads' last layer on ``source`` (N, C, H, W): to channels-last, times ``weight``
+    (C, K); nodes and tensors named ``/heads_fused/{stem}to_nhwc``, ``{stem}last``, with
+    output ``/heads_fused/{stem}last_matmul`` (N, H, W, K)."""
+    nhwc = f"{FUSED}/{stem}relu_nhwc"
+    return [
+        helper.make_node(
+            "Transpose", [source], [nhwc], name=f"{FUSED}/{stem}to_nhwc", perm=[0, 2, 3, 1]
+        ),
+        helper.make_node(
+            "MatMul", [nhwc, weight], [f"{FUSED}/{stem}last_matmul"], name=f"{FUSED}/{stem}last"
+        ),
+    ]
 
 
 def final_head_convs(model: onnx.ModelProto) -> list[str]:
