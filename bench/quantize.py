@@ -499,6 +499,8 @@ def quantize_int8(
     named in ``head_exact`` exact; it needs ``fuse``."""
     if head_rank is not None and not fuse:
         raise ValueError("head_rank factors the fused heads: it needs fuse=True")
+    if head_exact and head_rank is None:
+        raise ValueError("head_exact names branches left out of the factoring: it needs head_rank")
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -725,6 +727,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--model is required")
     if args.out_int8 and not args.data:
         parser.error("--out-int8 needs --data (calibration frames)")
+    if args.head_exact and args.head_rank is None:
+        parser.error("--head-exact only applies with --head-rank")
 
     reference = OnnxModel(args.model)
     if args.out_fused:

@@ -388,6 +388,8 @@ def test_int8_of_factored_heads_quantises_both_convs_and_says_so(
         quantize_int8(tiny_model, tmp_path / "x.onnx", scene_images, fuse=False, head_rank=20)
     with pytest.raises(ValueError, match="no branch"):
         quantize_int8(tiny_model, tmp_path / "x.onnx", scene_images, head_rank=8, head_exact=["x"])
+    with pytest.raises(ValueError, match="needs head_rank"):
+        quantize_int8(tiny_model, tmp_path / "x.onnx", scene_images, head_exact=["depth"])
 
 
 def test_int8_leaves_the_layers_it_is_told_to_keep_fp32(tiny_model, scene_images, tmp_path):
