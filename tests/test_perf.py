@@ -590,3 +590,49 @@ def test_committed_int8_model_is_quantised_from_the_committed_fp32_model():
     assert provenance["source_sha256"] == fp32.info.sha256
     assert int8.info.metadata["precision"] == "int8"
     assert int8.layout == fp32.layout and int8.outputs == fp32.outputs
+
+
+def test_paired_rounds_alternate_the_order_and_ratio_each_round():
+    """bench.ab: A and B take turns going first, every call of a round is timed, and each
+    round's B / A is the ratio of its two medians (a fake clock: B costs twice A)."""
+    from bench.ab import paired_rounds
+
+    now, calls = [0.0], []
+
+    def clock() -> float:
+        return now[0]
+
+    def make(name: str, cost_s: float):
+        def run(k: int) -> None:
+            calls.append((name, k))
+            now[0] += cost_s
+
+        return run
+
+    timing = paired_rounds(make("a", 0.010), make("b", 0.020), rounds=3, per_round=2, clock=clock)
+    firsts = [calls[i][0] for i in range(0, len(calls), 2)]
+    assert firsts == ["a", "b", "b", "a", "a", "b"]  # round 0 A first, round 1 B first, ...
+    assert [k for _, k in calls[:2]] == [0, 1]
+    assert timing.a_ms == pytest.approx([10.0] * 3) and timing.b_ms == pytest.approx([20.0] * 3)
+    summary = timing.summary()
+    assert summary["ratio_b_over_a_median"] == pytest.approx(2.0)
+    assert summary["rounds"] == 3 and summary["b_faster_rounds"] == 0
+    with pytest.raises(ValueError, match="rounds and per_round"):
+        paired_rounds(make("a", 0.0), make("b", 0.0), rounds=0, per_round=1)
+
+
+def test_ab_cli_times_two_files_on_rendered_frames(tiny_model, tmp_path):
+    """python -m bench.ab A B: a summary JSON of the rounds asked for, on the frames asked
+    for."""
+    from bench.ab import main as ab_main
+    from monopair.cli import main as cli_main
+
+    root = tmp_path / "d"
+    assert cli_main(["synth", str(root), "--frames", "4", "--seed", "3", "--workers", "1"]) == 0
+    out = tmp_path / "ab.json"
+    args = [str(tiny_model), str(tiny_model), "--data", str(root), "--frames", "2"]
+    assert ab_main([*args, "--rounds", "3", "--per-round", "2", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["rounds"] == 3 and report["frames"] == 2 and report["per_round"] == 2
+    assert report["a_median_ms"] > 0 and report["b_median_ms"] > 0
+    assert 0 <= report["b_faster_rounds"] <= 3
