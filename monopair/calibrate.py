@@ -499,7 +499,8 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
     kept. For the int8 file of a calibrated fp32 export: it copies the fp32 file's verdict,
     but its outputs differ, and so can the refinement's value. ``--choose-solve`` also chooses
     the solve again on ``--train-split`` with this file's outputs (the solver may have changed
-    since the export's calibration) and refits the posterior location scale under it."""
+    since the export's calibration) and refits the posterior location scale under it. The
+    report also holds this file's coverage on ``--val-split`` under the recorded scales."""
     model = Path(args.model)
     detector = Detector(model)
     before = detector.model.info.refinement
@@ -533,15 +534,19 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
             }
         )
         entries[f"{METADATA_PREFIX}sigma_scale"] = run.scale.to_json()
-        coverage = {k: v for k, v in run.ratios.coverage().items() if k.startswith("location")}
+        ratios = run.ratios
         print(f"solve: {solve.name} (gain on the calibration frames by solve: {gains})")
-        print(f"posterior location scale {run.scale.location}, coverage on val: {coverage}")
+        print(f"posterior location scale {run.scale.location}")
     else:
+        ratios = Ratios()
         reports = {
-            refine: evaluate_val(val, options, refine=refine == "on") for refine in ("off", "on")
+            "off": evaluate_val(val, options, refine=False),
+            "on": evaluate_val(val, options, refine=True, ratios=ratios),
         }
         verdict = before | refinement_verdict(reports, len(val_ids))
-        coverage = None
+    # this file's own sigmas under the recorded scales: an int8 file's outputs differ from
+    # those of the fp32 file the scales were fitted on
+    coverage = ratios.coverage()
     verdict["pair_score_threshold"] = options.pair_score_threshold
     # run again on a file it already re-measured, the calibrated file's verdict stays the one kept
     calibrated = before.get("calibrated_file_verdict") or {
@@ -550,18 +555,26 @@ def remeasure_refinement(args: argparse.Namespace) -> int:
     verdict["calibrated_file_verdict"] = calibrated
     entries[f"{METADATA_PREFIX}refinement"] = json.dumps(verdict, sort_keys=True)
     write_metadata(model, Path(args.out or model), entries)
+    print_coverage(coverage)
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
     print(
         f"refinement default: {verdict['default']} (moderate+hard gain {verdict['car_gain_sum']};"
         f" the calibrated file's: {calibrated['default']}, {calibrated['car_gain_sum']})"
     )
     if args.json:
-        report: dict[str, Any] = {"refinement": verdict}
-        if coverage is not None:
-            report |= {"sigma_scale": json.loads(entries[f"{METADATA_PREFIX}sigma_scale"])}
-            report["location_coverage_val"] = coverage
+        report: dict[str, Any] = {"refinement": verdict, "coverage_val": coverage}
+        if args.choose_solve:
+            report["sigma_scale"] = json.loads(entries[f"{METADATA_PREFIX}sigma_scale"])
         Path(args.json).write_text(json.dumps(report, indent=1))
     return 0
+
+
+def print_coverage(coverage: dict[str, dict[str, float | int | None]]) -> None:
+    """``Ratios.coverage()`` as a table on stdout."""
+    print("coverage on val (1 / 2 / 3 sigma):")
+    for name, c in coverage.items():
+        shares = " / ".join("-" if c[k] is None else f"{c[k]:.3f}" for k in SHARES)
+        print(f"  {name:18s} n={c['n']:6d}  {shares}")
 
 
 def _train_ids(ds: KittiDataset, args: argparse.Namespace) -> list[str]:
@@ -640,10 +653,7 @@ def main(args: argparse.Namespace) -> int:
         f"{threshold['cars_found_at_heatmap_threshold']} cars the heatmap found at "
         f"{HEATMAP_THRESHOLD:g} on the calibration frames)"
     )
-    print("coverage on val (1 / 2 / 3 sigma):")
-    for name, c in calibration["coverage_val"].items():
-        shares = " / ".join("-" if c[k] is None else f"{c[k]:.3f}" for k in SHARES)
-        print(f"  {name:18s} n={c['n']:6d}  {shares}")
+    print_coverage(calibration["coverage_val"])
     print(f"refinement on - off (Car AP40 E/M/H): {json.dumps(verdict['delta']['Car'])}")
     print(f"solve: {solve.name} (gain on the calibration frames by solve: {gains})")
     print(

@@ -386,6 +386,10 @@ def test_refinement_only_remeasures_the_default_and_keeps_the_calibration(tmp_pa
     args = ["calibrate", str(model), "--data", str(root), "--refinement-only"]
     assert main([*args, "--json", str(tmp_path / "r.json")]) == 0
     info = Detector(model).model.info
+    # the report holds this file's own coverage under the recorded scales, the posterior's too
+    coverage = json.loads((tmp_path / "r.json").read_text())["coverage_val"]
+    assert {"sigma_z", "sigma_uv", "location_sigma_z"} <= set(coverage)
+    assert coverage["sigma_z"]["n"] > 0 and coverage["location_sigma_z"]["n"] > 0
     assert info.refine_pair_score_threshold == shipped.score_threshold
     assert info.refine_default == measured["default"]
     assert info.refinement["delta"] == measured["delta"]
@@ -441,6 +445,9 @@ def test_refinement_only_can_choose_the_solve_again_from_the_files_own_outputs(t
     assert info.scoring == shipped.scoring
     report = json.loads((tmp_path / "r.json").read_text())
     assert tuple(report["sigma_scale"]["location"]) == info.sigma_scale.location
-    assert set(report["location_coverage_val"]) == {f"location_sigma_{a}" for a in "xyz"}
+    coverage = report["coverage_val"]
+    assert {f"location_sigma_{a}" for a in "xyz"} <= set(coverage)
+    measured = [c for c in coverage.values() if c["n"]]
+    assert measured and all(0 <= c["1sigma"] <= c["2sigma"] <= 1 for c in measured)
     with pytest.raises(SystemExit, match="goes with --refinement-only"):
         main(["calibrate", str(DEFAULT_MODEL), "--data", str(root), "--choose-solve"])
