@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.environment import library_versions
+from bench.environment import cpu_facts, library_versions
 from bench.latency import load_frames
 from models.preprocess import letterbox_affine, to_network_input
 from models.runtime import OnnxModel, RuntimeOptions
@@ -115,7 +115,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if args.json:
         report = {"model_a": args.model_a, "model_b": args.model_b, "frames": len(batches),
-                  "per_round": args.per_round, "libraries": library_versions()} | summary  # fmt: skip
+                  "per_round": args.per_round, "libraries": library_versions(),
+                  "cpu": cpu_facts()} | summary  # fmt: skip
         Path(args.json).write_text(json.dumps(report, indent=1))
     return 0
 

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from bench.environment import library_versions
+from bench.environment import cpu_facts, library_versions
 from kitti.dataset import KittiDataset
 from kitti.evaluate import evaluate_kitti
 from kitti.io import KittiObject
@@ -422,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
                     "size_bias_off": rendered_bias,
                     "real": real,
                     "libraries": library_versions(),
+                    "cpu": cpu_facts(),
                     "median_per_frame": {
                         k: float(np.median(v)) for k, v in times.items()
                     },  # ms, or counts

@@ -50,7 +50,7 @@ import numpy as np
 import onnx
 from numpy.typing import NDArray
 
-from bench.environment import library_versions
+from bench.environment import cpu_facts, library_versions
 from kitti.dataset import KittiDataset
 from models.decode import PEAK_INDICES, PEAK_SCORES, decode
 from models.layout import Layout
@@ -517,6 +517,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             "cpus": len(os.sched_getaffinity(0)),
             "processor": platform.processor() or platform.machine(),
             **library_versions(),
+            "cpu": cpu_facts(),
             "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
         },
         "frames": {"count": len(frames), "split": args.split, "jpeg_quality": JPEG_QUALITY},

@@ -486,6 +486,7 @@ def quantize_int8(
     keep_fp32: Sequence[str] = (),
     head_rank: int | None = None,
     head_exact: Sequence[str] = (),
+    reduce_range: bool = False,
 ) -> None:
     """Static QDQ int8 of the fp32 export ``fp32_path``, calibrated on ``image_paths``.
 
@@ -496,7 +497,10 @@ def quantize_int8(
     Nodes whose names match a regular expression of ``keep_fp32`` stay fp32 too.
     ``head_rank`` factors the fused heads' conv to that rank first (``factor_fused_heads``,
     its statistics from the same calibration frames), leaving the channels of the branches
-    named in ``head_exact`` exact; it needs ``fuse``."""
+    named in ``head_exact`` exact; it needs ``fuse``. ``reduce_range`` keeps the weights in
+    [-64, 64] (7 bits): x86 CPUs without VNNI multiply uint8 by int8 in pairs summed to a
+    saturating int16 (``VPMADDUBSW``), which 255 x 64 x 2 cannot overflow, so the file
+    computes the same on every x86 CPU, VNNI or not."""
     if head_rank is not None and not fuse:
         raise ValueError("head_rank factors the fused heads: it needs fuse=True")
     if head_exact and head_rank is None:
@@ -585,6 +589,7 @@ def quantize_int8(
             calibrate_method=methods[calibrate_method],
             calibration_providers=["CPUExecutionProvider"],
             extra_options=extra,
+            reduce_range=reduce_range,
         )
     quantized = onnx.load(str(out_path))
     del quantized.metadata_props[:]
@@ -596,7 +601,9 @@ def quantize_int8(
         "quantization": json.dumps(
             {
                 "source_sha256": model.info.sha256,
-                "format": "QDQ, uint8 activations, int8 per-channel weights",
+                "format": "QDQ, uint8 activations, int8 per-channel weights"
+                + (" in [-64, 64]" if reduce_range else ""),
+                "reduce_range": reduce_range,
                 "fused_heads": fuse,
                 "calibration": {"method": calibrate_method, "frames": len(image_paths)},
                 "kept_fp32": list(keep_fp32),
@@ -707,6 +714,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="with --head-rank: leave this branch's channels unfactored (repeatable)",
     )
     parser.add_argument(
+        "--reduce-range",
+        action="store_true",
+        help="7-bit weights: the same results on x86 CPUs with and without VNNI",
+    )
+    parser.add_argument(
         "--verdict",
         nargs=2,
         metavar=("FP32_JSON", "INT8_JSON"),
@@ -756,6 +768,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.keep_fp32,
             args.head_rank,
             args.head_exact,
+            args.reduce_range,
         )
         err = output_agreement(reference, OnnxModel(args.out_int8), check)
         print(f"wrote {args.out_int8} ({len(images)} calibration frames, {args.method})")

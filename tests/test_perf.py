@@ -636,3 +636,38 @@ def test_ab_cli_times_two_files_on_rendered_frames(tiny_model, tmp_path):
     assert report["rounds"] == 3 and report["frames"] == 2 and report["per_round"] == 2
     assert report["a_median_ms"] > 0 and report["b_median_ms"] > 0
     assert 0 <= report["b_faster_rounds"] <= 3
+
+
+def _int8_weights(proto: onnx.ModelProto) -> list[np.ndarray]:
+    """The int8 initializers that DequantizeLinear nodes read as weights."""
+    inits = {i.name: i for i in proto.graph.initializer}
+    return [
+        numpy_helper.to_array(inits[n.input[0]])
+        for n in proto.graph.node
+        if n.op_type == "DequantizeLinear"
+        and n.input[0] in inits
+        and inits[n.input[0]].data_type == TensorProto.INT8
+    ]
+
+
+def test_reduce_range_keeps_every_weight_where_pairs_of_products_cannot_saturate(
+    tiny_model, scene_images, tmp_path
+):
+    """bench.quantize --reduce-range: every int8 weight in [-64, 64], so a uint8 x int8 pair
+    summed to int16 (x86 without VNNI) cannot overflow; the file says so, and still follows
+    the fp32 outputs. Without it the weights use the full int8 range."""
+    full, reduced = tmp_path / "full.onnx", tmp_path / "reduced.onnx"
+    quantize_int8(tiny_model, full, scene_images)
+    quantize_int8(tiny_model, reduced, scene_images, reduce_range=True)
+    full_weights, reduced_weights = (_int8_weights(onnx.load(str(p))) for p in (full, reduced))
+    assert len(reduced_weights) == len(full_weights) >= 16
+    assert max(int(np.abs(w.astype(np.int16)).max()) for w in full_weights) > 64
+    assert all(np.abs(w.astype(np.int16)).max() <= 64 for w in reduced_weights)
+    meta = {p.key: p.value for p in onnx.load(str(reduced)).metadata_props}
+    assert json.loads(meta["monopair.quantization"])["reduce_range"] is True
+    model = OnnxModel(reduced)
+    size = (model.layout.input_width, model.layout.input_height)
+    err = output_agreement(
+        OnnxModel(tiny_model), model, list(calibration_batches(scene_images, size))
+    )
+    assert max(_with_signal(err).values()) < 0.25
