@@ -21,10 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.environment import cpu_facts, library_versions
-from bench.latency import load_frames
-from models.preprocess import letterbox_affine, to_network_input
+from bench.quantize import calibration_batches, split_images
 from models.runtime import OnnxModel, RuntimeOptions
-from monopair.images import decode_image
 
 
 @dataclass(frozen=True)
@@ -95,12 +93,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     layouts = {(m.layout.input_width, m.layout.input_height) for m in models}
     if len(layouts) != 1:
         parser.error(f"the two files take different input sizes: {sorted(layouts)}")
-    size = layouts.pop()
-    images = [decode_image(f.jpeg) for f in load_frames(Path(args.data), args.split, args.frames)]
-    batches = [
-        to_network_input(image, letterbox_affine(image.shape[1::-1], size), size)
-        for image in images
-    ]
+    # letterboxed as the runtime feeds the model (the int8 calibration's own reader)
+    images = split_images(Path(args.data), args.split, args.frames)
+    batches = list(calibration_batches(images, layouts.pop()))
     runs = [(lambda k, m=m: m.run(batches[k % len(batches)])) for m in models]
     for run in runs:
         for k in range(args.warmup):

@@ -38,18 +38,19 @@ def library_versions() -> dict[str, str]:
 def cpu_facts(cpuinfo: str | None = None) -> dict[str, str | bool | None]:
     """The CPU's model name and whether it has an int8 dot-product instruction (VNNI, in its
     AVX-512 or AVX form): from ``/proc/cpuinfo`` (or ``cpuinfo``'s text); None where unknown."""
+    model = platform.processor() or platform.machine()
     if cpuinfo is None:
         try:
             with open("/proc/cpuinfo", encoding="utf-8") as fh:
                 cpuinfo = fh.read()
         except OSError:
-            return {"model": platform.processor() or platform.machine(), "vnni": None}
+            return {"model": model, "vnni": None}
     fields: dict[str, str] = {}
     for line in cpuinfo.splitlines():
         key, _, value = line.partition(":")
         fields.setdefault(key.strip(), value.strip())
     flags = fields.get("flags", "").split()
     return {
-        "model": fields.get("model name", platform.processor() or platform.machine()),
+        "model": fields.get("model name", model),
         "vnni": bool({"avx512_vnni", "avx_vnni"} & set(flags)) if flags else None,
     }
