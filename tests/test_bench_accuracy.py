@@ -162,3 +162,30 @@ def test_scalar_pair_sigma_refines_with_the_mean_of_each_pairs_three(tmp_path):
             refined += 1
             assert not np.allclose(got.location[got.refined], own.location[got.refined])
     assert refined  # the frames had pairs to refine
+
+
+def test_accuracy_report_end_to_end_names_its_cpu(tmp_path, capsys):
+    """python -m bench.accuracy on a few rendered frames with the embedded model: the tables
+    print, and the markdown and the JSON say which CPU measured them (an int8 file computes
+    differently with and without VNNI)."""
+    import json
+
+    import pytest
+
+    from bench.accuracy import main
+    from models.runtime import DEFAULT_MODEL
+    from monopair.cli import main as cli_main
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("default model not present")
+    root = tmp_path / "d"
+    assert cli_main(["synth", str(root), "--frames", "4", "--seed", "5", "--workers", "1"]) == 0
+    out = tmp_path / "acc.json"
+    assert main(["--data", str(root), "--split", "val", "--limit", "2", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "## Table 2 layout: Car AP40 on 2 rendered val frames" in printed
+    cpu = cpu_facts()
+    assert f"CPU: {cpu['model']}, VNNI: " in printed
+    report = json.loads(out.read_text())
+    assert report["frames"] == 2 and report["cpu"] == cpu
+    assert report["libraries"] == library_versions()
