@@ -424,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
                     "size_bias_off": rendered_bias,
                     "real": real,
                     "libraries": library_versions(),
-                    "cpu": cpu_facts(),
+                    "cpu": cpu,
                     "median_per_frame": {
                         k: float(np.median(v)) for k, v in times.items()
                     },  # ms, or counts

@@ -601,9 +601,8 @@ def quantize_int8(
         "quantization": json.dumps(
             {
                 "source_sha256": model.info.sha256,
-                "format": "QDQ, uint8 activations, int8 per-channel weights"
-                + (" in [-64, 64]" if reduce_range else ""),
-                "reduce_range": reduce_range,
+                "format": "QDQ, uint8 activations, int8 per-channel weights",
+                "reduce_range": reduce_range,  # weights in [-64, 64]
                 "fused_heads": fuse,
                 "calibration": {"method": calibrate_method, "frames": len(image_paths)},
                 "kept_fp32": list(keep_fp32),
