@@ -53,8 +53,9 @@ EOF_CHECK
 # layers) cost most of int8's depth error (docs/performance.md, "The current model's int8");
 # with only those fp32, stage 7 lost 1.04 3D@0.5 (refinement off), with 0-4 fp32 none.
 # The heads' 3x3 conv (35% of inference on a CPU without VNNI) is factored: the six
-# branches the boxes and depth come from stay exact, the other five go through 64 whitened principal components
-# (docs/performance.md, "Factored heads"; 0.78x of its multiply-adds, no AP lost on one CPU)
+# branches the boxes and depth come from stay exact, the other five go through 64 whitened
+# principal components (docs/performance.md, "Factored heads"; 0.78x of its multiply-adds,
+# no AP lost on one CPU)
 $py -m bench.quantize --model "$fp32" --data "$data" --frames "$int8_frames" --out-int8 "$int8" \
     --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-4]/' --head-rank 64 \
     --head-exact heatmap --head-exact box_size --head-exact offset_2d \
