@@ -15,7 +15,7 @@ import argparse
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -84,12 +84,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=40)
     parser.add_argument("--per-round", type=int, default=10, help="timed runs per file a round")
     parser.add_argument("--warmup", type=int, default=3, help="untimed runs per file first")
+    parser.add_argument(
+        "--exact-int8-b",
+        action="store_true",
+        help="B's session with exact int8 products (RuntimeOptions.exact_int8): give one file "
+        "twice to time what exact products cost on a CPU without VNNI",
+    )
     parser.add_argument("--json", default=None, help="write the summary here")
     args = parser.parse_args(argv)
 
     # the service's defaults: no spinning, so neither session's idle threads slow the other
     options = RuntimeOptions(allow_spinning=False)
-    models = [OnnxModel(path, options) for path in (args.model_a, args.model_b)]
+    models = [
+        OnnxModel(args.model_a, options),
+        OnnxModel(args.model_b, replace(options, exact_int8=args.exact_int8_b)),
+    ]
     layouts = {(m.layout.input_width, m.layout.input_height) for m in models}
     if len(layouts) != 1:
         parser.error(f"the two files take different input sizes: {sorted(layouts)}")
@@ -110,8 +119,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if args.json:
         report = {"model_a": args.model_a, "model_b": args.model_b, "frames": len(batches),
-                  "per_round": args.per_round, "libraries": library_versions(),
-                  "cpu": cpu_facts()} | summary  # fmt: skip
+                  "per_round": args.per_round, "exact_int8_b": args.exact_int8_b,
+                  "libraries": library_versions(), "cpu": cpu_facts()} | summary  # fmt: skip
         Path(args.json).write_text(json.dumps(report, indent=1))
     return 0
 

@@ -44,6 +44,13 @@ class RuntimeOptions:
     # after every run (docs/performance.md).
     stop_spinning_after_run: bool = True
     dynamic_block_base: int = 0  # > 0: ORT splits parallel loops into shrinking blocks
+    # Exact int8 products on x86 CPUs without VNNI, where ONNX Runtime's u8 x s8 kernels sum
+    # pairs of products in a saturating int16 (there the Car M+H BEV/3D sum of the served
+    # file was 4.16 lower; README "The int8 file's numbers depend on the CPU"):
+    # ``session.x64quantprecision`` makes them u8 x u8, exact and slower. ORT applies it only
+    # on such CPUs (with VNNI the outputs are bit-identical). Off: its speed where it acts is
+    # unmeasured (``bench.ab --exact-int8-b``).
+    exact_int8: bool = False
 
 
 @dataclass
@@ -198,6 +205,8 @@ def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
         so.add_session_config_entry("session.force_spinning_stop", "1")
     if options.dynamic_block_base > 0:
         so.add_session_config_entry("session.dynamic_block_base", str(options.dynamic_block_base))
+    if options.exact_int8:
+        so.add_session_config_entry("session.x64quantprecision", "1")
     if options.optimized_model_path:
         so.optimized_model_filepath = options.optimized_model_path
     return so

@@ -123,6 +123,7 @@ class Predictor:
                 intra_op_threads=self.plan.intra_op_threads,
                 inter_op_threads=1,
                 allow_spinning=self.settings.allow_spinning,
+                exact_int8=self.settings.exact_int8,
             )
             detector = Detector(self.settings.model_path, runtime)
             self._warm_up(detector)
@@ -164,6 +165,7 @@ class Predictor:
                 "intra_op_threads": self.plan.intra_op_threads,
                 "cpus": self.plan.cpus,
                 "queue_limit": self.settings.queue_limit,
+                "exact_int8": self.settings.exact_int8,
             }
         }
 

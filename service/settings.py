@@ -26,6 +26,7 @@ class ServiceSettings(BaseSettings):
     )
     intra_op_threads: int = Field(default=0, ge=0, description="ORT intra-op threads (0: derive)")
     allow_spinning: bool = False  # ORT busy-waiting burns CPU other requests could use
+    exact_int8: bool = False  # RuntimeOptions.exact_int8: for x86 CPUs without VNNI
     queue_limit: int = Field(
         default=8, ge=0, description="requests waiting for a worker, past it 503"
     )

@@ -188,4 +188,5 @@ def test_accuracy_report_end_to_end_names_its_cpu(tmp_path, capsys):
     assert f"CPU: {cpu['model']}, VNNI: " in printed
     report = json.loads(out.read_text())
     assert report["frames"] == 2 and report["cpu"] == cpu
+    assert report["exact_int8"] is False
     assert report["libraries"] == library_versions()

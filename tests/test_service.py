@@ -505,6 +505,7 @@ def test_model_metadata(client: httpx.Client, library: Detector, model_path: Pat
     }
     assert [b["name"] for b in meta["branches"]] == [b.name for b in library.layout.branches]
     assert meta["runtime"]["workers"] * meta["runtime"]["intra_op_threads"] <= service_cpus()
+    assert meta["runtime"]["exact_int8"] is False  # MONOPAIR_EXACT_INT8: CPUs without VNNI
     info = library.model.info
     assert meta["score_threshold"] == info.score_threshold
     assert meta["depth_confidence"] == info.depth_confidence
@@ -891,6 +892,25 @@ def test_cli_flags_override_environment(monkeypatch: pytest.MonkeyPatch) -> None
     assert (settings.port, settings.queue_limit, settings.request_timeout_s) == (9001, 5, 2.0)
     too_many = ["serve", "--workers", "64", "--intra-op-threads", "64", "--model", "x.onnx"]
     assert main(too_many) == 2  # refused before anything starts
+
+
+def test_exact_int8_setting_reaches_the_model_session(
+    model_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """MONOPAIR_EXACT_INT8=true: the detector's session multiplies int8 exactly where the CPU
+    would saturate (RuntimeOptions.exact_int8), and /v1/model says so."""
+    monkeypatch.setenv("MONOPAIR_EXACT_INT8", "true")
+    settings = settings_for(model_path, warmup_runs=0)
+    assert settings.exact_int8
+    with LiveServer(settings) as live:
+        live.wait_ready()
+        session = live.app.state.predictor.detector.model.session
+        assert (
+            session.get_session_options().get_session_config_entry("session.x64quantprecision")
+            == "1"
+        )
+        with httpx.Client(base_url=live.url, timeout=30) as http:
+            assert http.get("/v1/model").json()["runtime"]["exact_int8"] is True
 
 
 def test_subprocess_server_memory_flat_and_graceful_shutdown(
