@@ -1,0 +1,245 @@
+"""Where a model's 3D error comes from: each part of its boxes replaced by the truth in turn.
+
+    python -m bench.error_budget --data data/kitti_synth_v2 --split val \
+        [--model models/weights/monopair_lite_int8.onnx] [--limit N] [--json out.json]
+
+For every Car detection at or above ``--score`` that matches a label (same class, 2D IoU >=
+0.5, ``monopair.calibrate.match``), refinement off, rendered frames at their own depth scale:
+
+1. **Oracle table**: the share of those cars whose box reaches 3D IoU 0.5 / 0.7 and BEV IoU 0.5
+   with the label as predicted, and with one part at a time taken from the label instead:
+   the depth z, the projected 3D centre (u, v), the dimensions, the yaw (the observation
+   angle alpha as the label has it), depth and centre together, and everything but depth.
+   The part whose oracle raises the shares most is the one that holds the 3D AP back.
+2. **Depth table** by labelled distance: the network's median |z error| and bias, its sigma_z
+   coverage at 1 sigma, and beside it the depth the box's own 2D height gives with the
+   predicted dimensions and yaw (``box_height_depth``): how far it is from the truth and how
+   its error correlates with the network's (a second depth cue is only worth fusing when it
+   is about as good and its errors are independent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from kitti.dataset import KittiDataset
+from kitti.io import KittiObject
+from kitti.iou import bev_and_3d_iou
+from models import geometry
+from models.runtime import DEFAULT_MODEL
+from models.types import Detections
+from monopair.calibrate import match
+from monopair.images import decode_image
+from monopair.pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
+
+from .environment import cpu_facts, library_versions
+
+ORACLES = ("predicted", "depth", "centre_uv", "dimensions", "yaw", "depth+centre_uv",
+           "all_but_depth")  # fmt: skip
+DEPTH_BINS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 80.0)
+
+
+def box_height_depth(
+    P: NDArray,
+    center_uv: NDArray,
+    dims: NDArray,
+    alpha: NDArray,
+    box_height: NDArray,
+    depth: NDArray,
+    image_size: tuple[int, int],
+    iterations: int = 8,
+) -> NDArray[np.float64]:
+    """The depth at which the 3D box (``dims``, observation angle ``alpha``, centre on the ray
+    of ``center_uv``) projects to a 2D box ``box_height`` pixels tall inside an image of
+    ``image_size`` (w, h; boxes are clipped to it, as KITTI's are), from ``depth`` by fixed
+    point (the projected height falls about as 1 / z), clipped to 0.5-200 m."""
+    z = np.asarray(depth, dtype=np.float64).copy()
+    for _ in range(iterations):
+        centre = geometry.backproject(P, center_uv[:, 0], center_uv[:, 1], z)
+        yaw = geometry.alpha_to_rotation_y(alpha, centre[:, 0], centre[:, 2])
+        corners = geometry.box_corners(dims, geometry.center_to_bottom(centre, dims[:, 0]), yaw)
+        box, _ = geometry.projected_box_2d(P, corners, image_size)
+        z = np.clip(z * (box[:, 3] - box[:, 1]) / box_height, 0.5, 200.0)
+    return z
+
+
+def oracle_ious(
+    detections: Detections, labels: list[KittiObject], P: NDArray
+) -> dict[str, NDArray[np.float64]]:
+    """(n, 2) 3D and BEV IoU with its label of each detection (all matched, ``labels[n]``)
+    as predicted and under each oracle of ``ORACLES``."""
+    truth_loc = np.array([g.location for g in labels], dtype=np.float64).reshape(-1, 3)
+    truth_dims = np.array([g.dims for g in labels], dtype=np.float64).reshape(-1, 3)
+    truth_yaw = np.array([g.rotation_y for g in labels], dtype=np.float64)
+    truth_centre = geometry.bottom_to_center(truth_loc, truth_dims[:, 0])
+    truth_uv, _ = geometry.project(P, truth_centre)
+    truth_alpha = geometry.rotation_y_to_alpha(truth_yaw, truth_centre[:, 0], truth_centre[:, 2])
+    d = detections
+    parts = {  # (centre uv, depth, dims, alpha)
+        "predicted": (d.center_uv, d.depth, d.dims, d.alpha),
+        "depth": (d.center_uv, truth_centre[:, 2], d.dims, d.alpha),
+        "centre_uv": (truth_uv, d.depth, d.dims, d.alpha),
+        "dimensions": (d.center_uv, d.depth, truth_dims, d.alpha),
+        "yaw": (d.center_uv, d.depth, d.dims, truth_alpha),
+        "depth+centre_uv": (truth_uv, truth_centre[:, 2], d.dims, d.alpha),
+        "all_but_depth": (truth_uv, d.depth, truth_dims, truth_alpha),
+    }
+    out = {}
+    for name, (uv, z, dims, alpha) in parts.items():
+        centre = geometry.backproject(P, uv[:, 0], uv[:, 1], z)
+        yaw = geometry.alpha_to_rotation_y(alpha, centre[:, 0], centre[:, 2])
+        location = geometry.center_to_bottom(centre, dims[:, 0])
+        bev, iou3d = bev_and_3d_iou(location, dims, yaw, truth_loc, truth_dims, truth_yaw)
+        out[name] = np.stack([iou3d, bev], axis=1)
+    return out
+
+
+def frame_rows(
+    detections: Detections,
+    labels: list[KittiObject],
+    P: NDArray,
+    classes: tuple[str, ...],
+    image_size: tuple[int, int],
+    score: float,
+) -> tuple[dict[str, NDArray], NDArray]:
+    """One frame's oracle IoUs and depth rows (truth z, network z, sigma_z, box-height z;
+    box-height z NaN where the box touches the top or bottom of the image) of its matched
+    Car detections at or above ``score``."""
+    found = match(detections, labels, classes)
+    keep = np.flatnonzero((found >= 0) & (detections.cls == 0) & (detections.score >= score))
+    if keep.size == 0:
+        return {name: np.zeros((0, 2)) for name in ORACLES}, np.zeros((0, 4))
+    d = detections.select(keep)
+    matched = [labels[g] for g in found[keep]]
+    ious = oracle_ious(d, matched, P)
+    dims = np.array([g.dims for g in matched], dtype=np.float64)
+    truth_z = geometry.bottom_to_center(np.array([g.location for g in matched]), dims[:, 0])[:, 2]
+    height = d.bbox[:, 3] - d.bbox[:, 1]
+    box_z = box_height_depth(P, d.center_uv, d.dims, d.alpha, height, d.depth, image_size)
+    box_z[(d.bbox[:, 1] <= 1.0) | (d.bbox[:, 3] >= image_size[1] - 2.0) | (height <= 1.0)] = np.nan
+    return ious, np.stack([truth_z, d.depth, d.sigma_depth, box_z], axis=1)
+
+
+def oracle_table(ious: dict[str, NDArray]) -> dict[str, dict[str, float]]:
+    """Share of cars at 3D IoU >= 0.5 and 0.7 and BEV IoU >= 0.5, per oracle."""
+    return {
+        name: {
+            "3d@0.5": float(np.mean(v[:, 0] >= 0.5)) if len(v) else float("nan"),
+            "3d@0.7": float(np.mean(v[:, 0] >= 0.7)) if len(v) else float("nan"),
+            "bev@0.5": float(np.mean(v[:, 1] >= 0.5)) if len(v) else float("nan"),
+        }
+        for name, v in ious.items()
+    }
+
+
+def depth_table(rows: NDArray) -> list[dict[str, float]]:
+    """Per labelled-distance bin: the network's and the box height's depth errors."""
+    truth, net, sigma, box = rows.T if len(rows) else np.zeros((4, 0))
+    out = []
+    for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:], strict=True):
+        s = (truth >= lo) & (truth < hi)
+        b = s & np.isfinite(box)
+        if not s.any():
+            continue
+        entry = {
+            "from_m": lo,
+            "to_m": hi,
+            "cars": int(s.sum()),
+            "network_median_abs_m": float(np.median(np.abs(net[s] - truth[s]))),
+            "network_median_bias_m": float(np.median(net[s] - truth[s])),
+            "sigma_z_coverage_1sigma": float(np.mean(np.abs(net[s] - truth[s]) <= sigma[s])),
+        }
+        if b.sum() >= 2:
+            entry |= {
+                "box_height_median_abs_m": float(np.median(np.abs(box[b] - truth[b]))),
+                "box_height_median_bias_m": float(np.median(box[b] - truth[b])),
+                "error_correlation": float(np.corrcoef(net[b] - truth[b], box[b] - truth[b])[0, 1]),
+            }
+        out.append(entry)
+    return out
+
+
+def print_tables(oracles: dict[str, dict[str, float]], depth: list[dict], cars: int) -> None:
+    print(f"{cars} matched cars; share of them at or above each IoU")
+    print("| oracle (from the label) | 3D@0.5 | 3D@0.7 | BEV@0.5 |\n|---|---|---|---|")
+    for name, v in oracles.items():
+        print(f"| {name} | {v['3d@0.5']:.3f} | {v['3d@0.7']:.3f} | {v['bev@0.5']:.3f} |")
+    print("\n| z (m) | cars | network |err| / bias | sigma_z 1-sigma coverage "
+          "| box-height |err| / bias | error correlation |\n|---|---|---|---|---|---|")  # fmt: skip
+    for e in depth:
+        box = (
+            f"{e['box_height_median_abs_m']:.2f} / {e['box_height_median_bias_m']:+.2f} | "
+            f"{e['error_correlation']:.2f}"
+            if "box_height_median_abs_m" in e
+            else "- | -"
+        )
+        print(
+            f"| {e['from_m']:.0f}-{e['to_m']:.0f} | {e['cars']} | "
+            f"{e['network_median_abs_m']:.2f} / {e['network_median_bias_m']:+.2f} | "
+            f"{e['sigma_z_coverage_1sigma']:.3f} | {box} |"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    parser.add_argument("--data", type=Path, required=True, help="labelled KITTI-layout root")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--limit", type=int)
+    parser.add_argument("--score", type=float, default=0.2, help="cars at or above this score")
+    parser.add_argument("--depth-scale", type=float, default=RENDERED_DEPTH_SCALE,
+                        help="1 for renderings (default); the model's own for photographs")  # fmt: skip
+    parser.add_argument("--json", type=Path, help="write the tables here")
+    args = parser.parse_args(argv)
+    detector = Detector(args.model)
+    ds = KittiDataset(args.data)
+    frames = ds.frames(args.split)[: args.limit]
+    options = PipelineOptions(
+        score_threshold=args.score, refine=False, depth_scale=args.depth_scale
+    )
+    ious: dict[str, list[NDArray]] = {name: [] for name in ORACLES}
+    rows = []
+    for frame in tqdm(frames, desc="frames", unit="frame"):
+        image = decode_image(ds.image_path(frame).read_bytes())
+        calib = ds.calib(frame).camera
+        result = detector.detect(image, calib, options)
+        frame_ious, frame_depth = frame_rows(
+            result.detections,
+            ds.label(frame),
+            calib.P,
+            detector.classes,
+            (image.shape[1], image.shape[0]),
+            args.score,
+        )
+        for name in ORACLES:
+            ious[name].append(frame_ious[name])
+        rows.append(frame_depth)
+    joined = {name: np.concatenate(v) for name, v in ious.items()}
+    oracles, depth = oracle_table(joined), depth_table(np.concatenate(rows))
+    print_tables(oracles, depth, len(joined["predicted"]))
+    if args.json:
+        report = {
+            "model": str(args.model),
+            "data": str(args.data),
+            "split": str(args.split),
+            "frames": len(frames),
+            "score": args.score,
+            "depth_scale": args.depth_scale,
+            "cars": len(joined["predicted"]),
+            "oracles": oracles,
+            "depth": depth,
+            "libraries": library_versions(),
+            "cpu": cpu_facts(),
+        }
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
