@@ -16,12 +16,20 @@ For every Car detection at or above ``--score`` that matches a label (same class
    predicted dimensions and yaw (``box_height_depth``): how far it is from the truth and how
    its error correlates with the network's (a second depth cue is only worth fusing when it
    is about as good and its errors are independent).
+3. **Refinement table**: the same cars the pair refinement moved (refinement on, the model's
+   solve and pair threshold), before and after: their share at 3D IoU 0.5 / 0.7 and median
+   |z error|, and the share whose depth error it lowered.
+4. **Pair table**: for the decoded pairs of two matched cars, each axis of k^v (eq. 5, in the
+   pair's local frame) as the pair head reads it and as the difference of the two cars' own
+   decoded centres gives it, against the labels' k^v. The refinement can only gain where
+   the head knows the pair's geometry better than the two objects do apart.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +41,7 @@ from kitti.io import KittiObject
 from kitti.iou import bev_and_3d_iou
 from models import geometry
 from models.runtime import DEFAULT_MODEL
-from models.types import Detections
+from models.types import Detections, PairConstraints
 from monopair.calibrate import match
 from monopair.images import decode_image
 from monopair.pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
@@ -126,6 +134,95 @@ def frame_rows(
     return ious, np.stack([truth_z, d.depth, d.sigma_depth, box_z], axis=1)
 
 
+def refinement_rows(
+    before: Detections,
+    after: Detections,
+    labels: list[KittiObject],
+    P: NDArray,
+    classes: tuple[str, ...],
+    score: float,
+) -> NDArray:
+    """(3D IoU before, after, |z error| before, after) of each matched Car detection at or
+    above ``score`` that the refinement moved (``after`` is ``before`` refined: same order)."""
+    found = match(before, labels, classes)
+    keep = np.flatnonzero(
+        (found >= 0) & (before.cls == 0) & (before.score >= score) & after.refined
+    )
+    if keep.size == 0:
+        return np.zeros((0, 4))
+    matched = [labels[g] for g in found[keep]]
+    iou = [oracle_ious(d.select(keep), matched, P)["predicted"][:, 0] for d in (before, after)]
+    dims = np.array([g.dims for g in matched], dtype=np.float64)
+    truth_z = geometry.bottom_to_center(np.array([g.location for g in matched]), dims[:, 0])[:, 2]
+    z_err = [np.abs(d.depth[keep] - truth_z) for d in (before, after)]
+    return np.stack([*iou, *z_err], axis=1)
+
+
+def pair_rows(
+    detections: Detections,
+    pairs: PairConstraints,
+    labels: list[KittiObject],
+    classes: tuple[str, ...],
+) -> NDArray:
+    """(k^v truth, k^v from the two decoded centres, k^v of the pair head), 3 axes each, of
+    the decoded pairs whose two members match two different Car labels."""
+    if not len(pairs):
+        return np.zeros((0, 9))
+    found = match(detections, labels, classes)
+    i, j = pairs.i, pairs.j
+    both = (found[i] >= 0) & (found[j] >= 0) & (found[i] != found[j])
+    both &= (detections.cls[i] == 0) & (detections.cls[j] == 0)
+    if not both.any():
+        return np.zeros((0, 9))
+    i, j = i[both], j[both]
+    loc = np.array([g.location for g in labels], dtype=np.float64)
+    truth_centre = geometry.bottom_to_center(loc, np.array([g.dims[0] for g in labels]))
+    centre = detections.center
+    return np.concatenate(
+        [
+            geometry.pair_distance(truth_centre[found[i]], truth_centre[found[j]]),
+            geometry.pair_distance(centre[i], centre[j]),
+            pairs.distance[both],
+        ],
+        axis=1,
+    )
+
+
+def pair_table(rows: NDArray) -> dict[str, dict[str, float]]:
+    """Per axis of k^v: median |error| of the pair head and of the two centres' difference,
+    the share of pairs where the head is closer, and the correlation of the two errors."""
+    out = {}
+    for a, axis in enumerate("xyz"):
+        truth, own, head = rows[:, a], rows[:, 3 + a], rows[:, 6 + a]
+        if len(rows) < 2:
+            continue
+        out[axis] = {
+            "pairs": len(rows),
+            "head_median_abs_m": float(np.median(np.abs(head - truth))),
+            "centres_median_abs_m": float(np.median(np.abs(own - truth))),
+            "head_closer": float(np.mean(np.abs(head - truth) < np.abs(own - truth))),
+            "error_correlation": float(np.corrcoef(head - truth, own - truth)[0, 1]),
+        }
+    return out
+
+
+def refinement_table(rows: NDArray) -> dict[str, float | int]:
+    """The refined cars' shares at 3D IoU 0.5 / 0.7 and median |z error|, before and after."""
+    if not len(rows):
+        return {"cars": 0}
+    before, after, err_before, err_after = rows.T
+    return {
+        "cars": len(rows),
+        "3d@0.5_before": float(np.mean(before >= 0.5)),
+        "3d@0.5_after": float(np.mean(after >= 0.5)),
+        "3d@0.7_before": float(np.mean(before >= 0.7)),
+        "3d@0.7_after": float(np.mean(after >= 0.7)),
+        "median_abs_z_before_m": float(np.median(err_before)),
+        "median_abs_z_after_m": float(np.median(err_after)),
+        "z_error_lowered": float(np.mean(err_after < err_before)),
+    }
+
+
 def oracle_table(ious: dict[str, NDArray]) -> dict[str, dict[str, float]]:
     """Share of cars at 3D IoU >= 0.5 and 0.7 and BEV IoU >= 0.5, per oracle."""
     return {
@@ -165,7 +262,13 @@ def depth_table(rows: NDArray) -> list[dict[str, float]]:
     return out
 
 
-def print_tables(oracles: dict[str, dict[str, float]], depth: list[dict], cars: int) -> None:
+def print_tables(
+    oracles: dict[str, dict[str, float]],
+    depth: list[dict],
+    refined: dict,
+    pairs: dict[str, dict[str, float]],
+    cars: int,
+) -> None:
     print(f"{cars} matched cars; share of them at or above each IoU")
     print("| oracle (from the label) | 3D@0.5 | 3D@0.7 | BEV@0.5 |\n|---|---|---|---|")
     for name, v in oracles.items():
@@ -184,6 +287,24 @@ def print_tables(oracles: dict[str, dict[str, float]], depth: list[dict], cars: 
             f"{e['network_median_abs_m']:.2f} / {e['network_median_bias_m']:+.2f} | "
             f"{e['sigma_z_coverage_1sigma']:.3f} | {box} |"
         )
+    if refined["cars"]:
+        print(
+            f"\nRefined by the pair graph: {refined['cars']} of these cars; 3D@0.5 "
+            f"{refined['3d@0.5_before']:.3f} -> {refined['3d@0.5_after']:.3f}, 3D@0.7 "
+            f"{refined['3d@0.7_before']:.3f} -> {refined['3d@0.7_after']:.3f}, median |z error| "
+            f"{refined['median_abs_z_before_m']:.2f} -> {refined['median_abs_z_after_m']:.2f} m, "
+            f"lowered for {refined['z_error_lowered']:.1%}"
+        )
+    if pairs:
+        n = pairs["x"]["pairs"]
+        print(f"\n| k^v axis ({n} pairs of matched cars) | pair head median abs err (m) "
+              "| the two centres' difference | head closer | error correlation |\n"
+              "|---|---|---|---|---|")  # fmt: skip
+        for axis, e in pairs.items():
+            print(
+                f"| {axis} | {e['head_median_abs_m']:.3f} | {e['centres_median_abs_m']:.3f} | "
+                f"{e['head_closer']:.1%} | {e['error_correlation']:.2f} |"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -204,25 +325,35 @@ def main(argv: list[str] | None = None) -> int:
         score_threshold=args.score, refine=False, depth_scale=args.depth_scale
     )
     ious: dict[str, list[NDArray]] = {name: [] for name in ORACLES}
-    rows = []
+    rows, moved, paired = [], [], []
     for frame in tqdm(frames, desc="frames", unit="frame"):
         image = decode_image(ds.image_path(frame).read_bytes())
-        calib = ds.calib(frame).camera
-        result = detector.detect(image, calib, options)
+        calib, labels = ds.calib(frame).camera, ds.label(frame)
+        size = (image.shape[1], image.shape[0])
+        outputs, affine = detector.infer(image)
+        result = detector.postprocess(outputs, affine, size, calib, options)
+        plain = result.detections
+        paired.append(pair_rows(plain, result.pairs, labels, detector.classes))
         frame_ious, frame_depth = frame_rows(
-            result.detections,
-            ds.label(frame),
-            calib.P,
-            detector.classes,
-            (image.shape[1], image.shape[0]),
-            args.score,
+            plain, labels, calib.P, detector.classes, size, args.score
         )
         for name in ORACLES:
             ious[name].append(frame_ious[name])
         rows.append(frame_depth)
+        if detector.refines(replace(options, refine=True)):
+            refined = detector.postprocess(
+                outputs, affine, size, calib, replace(options, refine=True)
+            )
+            moved.append(
+                refinement_rows(
+                    plain, refined.detections, labels, calib.P, detector.classes, args.score
+                )
+            )
     joined = {name: np.concatenate(v) for name, v in ious.items()}
     oracles, depth = oracle_table(joined), depth_table(np.concatenate(rows))
-    print_tables(oracles, depth, len(joined["predicted"]))
+    refinement = refinement_table(np.concatenate(moved) if moved else np.zeros((0, 4)))
+    pairs = pair_table(np.concatenate(paired))
+    print_tables(oracles, depth, refinement, pairs, len(joined["predicted"]))
     if args.json:
         report = {
             "model": str(args.model),
@@ -234,6 +365,8 @@ def main(argv: list[str] | None = None) -> int:
             "cars": len(joined["predicted"]),
             "oracles": oracles,
             "depth": depth,
+            "refinement": refinement,
+            "pairs": pairs,
             "libraries": library_versions(),
             "cpu": cpu_facts(),
         }

@@ -47,9 +47,9 @@ class RuntimeOptions:
     # Exact int8 products on x86 CPUs without VNNI, where ONNX Runtime's u8 x s8 kernels sum
     # pairs of products in a saturating int16 (there the Car M+H BEV/3D sum of the served
     # file was 4.16 lower; README "The int8 file's numbers depend on the CPU"):
-    # ``session.x64quantprecision`` makes them u8 x u8, exact and slower. ORT applies it only
-    # on such CPUs (with VNNI the outputs are bit-identical). Off: its speed where it acts is
-    # unmeasured (``bench.ab --exact-int8-b``).
+    # ``session.x64quantprecision`` makes them u8 x u8, exact and slower. With VNNI the outputs
+    # are bit-identical and inference took 1.71x as long (session 39, ``bench.ab FILE FILE
+    # --exact-int8-b``): never worth it there. Off: untried on a CPU without VNNI.
     exact_int8: bool = False
 
 

@@ -565,7 +565,7 @@ def test_runtime_options_reach_the_session_and_keep_outputs(tiny_model):
             np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6)
 
 
-def test_exact_int8_reaches_the_session_and_acts_only_where_products_saturate():
+def test_exact_int8_reaches_the_session_and_changes_outputs_only_where_products_saturate():
     """``exact_int8`` sets ORT's ``session.x64quantprecision``. The served int8 file then gives
     the same outputs on CPUs whose int8 products are exact anyway (VNNI, or not x86), and
     other outputs on x86 CPUs without VNNI, whose u8 x s8 kernels saturate."""
