@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # From a training checkpoint to the committed default model, measured (the model card's
 # numbers): export, calibrate the sigmas and decide the refinement default, int8, the int8
-# file's own refinement default, its depth scale for photographs, accuracy.
+# file's own refinement default, its depth scale for photographs, accuracy, error budget.
 #   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 REAL_DEV_ROOT RAW_DRIVE
 # REAL_DEV_ROOT: labelled real frames reported beside rendered val ("" for none); RAW_DRIVE:
 # unlabelled real frames with calib.txt (../shared/kitti_raw/2011_09_26_drive_0052) for the
@@ -75,6 +75,11 @@ fi
 # The int8 model is the one served (models.runtime.DEFAULT_MODEL): the full val is its
 $py -m bench.accuracy --data "$data" --split val --score-threshold 0.1 "${real_args[@]}" \
     --model "$int8" --json docs/accuracy.json | tee runs/accuracy_int8.md
+# Where its 3D error comes from: each part of the boxes from the labels in turn, depth by
+# distance, what the refinement moves and how the pair head compares (model card, "Where the
+# 3D error comes from")
+$py -m bench.error_budget --data "$data" --split val --model "$int8" \
+    --json docs/error_budget.json | tee runs/error_budget_int8.md
 $py -m bench.accuracy --data "$data" --limit 800 --model "$fp32" --json runs/fp32_800.json > /dev/null
 $py -m bench.accuracy --data "$data" --limit 800 --model "$int8" --json runs/int8_800.json > /dev/null
 $py -m bench.quantize --verdict runs/fp32_800.json runs/int8_800.json || true
