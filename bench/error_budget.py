@@ -42,7 +42,7 @@ from kitti.iou import bev_and_3d_iou
 from models import geometry
 from models.runtime import DEFAULT_MODEL
 from models.types import Detections, PairConstraints
-from monopair.calibrate import match
+from monopair.calibrate import label_centres, match
 from monopair.images import decode_image
 from monopair.pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
 
@@ -85,7 +85,7 @@ def oracle_ious(
     truth_loc = np.array([g.location for g in labels], dtype=np.float64).reshape(-1, 3)
     truth_dims = np.array([g.dims for g in labels], dtype=np.float64).reshape(-1, 3)
     truth_yaw = np.array([g.rotation_y for g in labels], dtype=np.float64)
-    truth_centre = geometry.bottom_to_center(truth_loc, truth_dims[:, 0])
+    truth_centre = label_centres(labels)
     truth_uv, _ = geometry.project(P, truth_centre)
     truth_alpha = geometry.rotation_y_to_alpha(truth_yaw, truth_centre[:, 0], truth_centre[:, 2])
     d = detections
@@ -108,79 +108,63 @@ def oracle_ious(
     return out
 
 
-def frame_rows(
-    detections: Detections,
-    labels: list[KittiObject],
-    P: NDArray,
-    classes: tuple[str, ...],
-    image_size: tuple[int, int],
-    score: float,
-) -> tuple[dict[str, NDArray], NDArray]:
-    """One frame's oracle IoUs and depth rows (truth z, network z, sigma_z, box-height z;
-    box-height z NaN where the box touches the top or bottom of the image) of its matched
-    Car detections at or above ``score``."""
-    found = match(detections, labels, classes)
+def matched_cars(
+    detections: Detections, found: NDArray, labels: list[KittiObject], score: float
+) -> tuple[NDArray[np.int64], list[KittiObject]]:
+    """The indices of the Car detections at or above ``score`` that ``found`` (``match``)
+    gives a label, and those labels."""
     keep = np.flatnonzero((found >= 0) & (detections.cls == 0) & (detections.score >= score))
-    if keep.size == 0:
+    return keep, [labels[g] for g in found[keep]]
+
+
+def frame_rows(
+    cars: Detections, labels: list[KittiObject], P: NDArray, image_size: tuple[int, int]
+) -> tuple[dict[str, NDArray], NDArray]:
+    """Oracle IoUs and depth rows (truth z, network z, sigma_z, box-height z; box-height z
+    NaN where the box touches the top or bottom of the image) of matched detections
+    ``cars`` (``labels[n]`` is the label of car n)."""
+    if not len(cars):
         return {name: np.zeros((0, 2)) for name in ORACLES}, np.zeros((0, 4))
-    d = detections.select(keep)
-    matched = [labels[g] for g in found[keep]]
-    ious = oracle_ious(d, matched, P)
-    dims = np.array([g.dims for g in matched], dtype=np.float64)
-    truth_z = geometry.bottom_to_center(np.array([g.location for g in matched]), dims[:, 0])[:, 2]
-    height = d.bbox[:, 3] - d.bbox[:, 1]
-    box_z = box_height_depth(P, d.center_uv, d.dims, d.alpha, height, d.depth, image_size)
-    box_z[(d.bbox[:, 1] <= 1.0) | (d.bbox[:, 3] >= image_size[1] - 2.0) | (height <= 1.0)] = np.nan
-    return ious, np.stack([truth_z, d.depth, d.sigma_depth, box_z], axis=1)
+    ious = oracle_ious(cars, labels, P)
+    height = cars.bbox[:, 3] - cars.bbox[:, 1]
+    box_z = box_height_depth(P, cars.center_uv, cars.dims, cars.alpha, height, cars.depth,
+                             image_size)  # fmt: skip
+    cut = (cars.bbox[:, 1] <= 1.0) | (cars.bbox[:, 3] >= image_size[1] - 2.0)
+    box_z[cut | (height <= 1.0)] = np.nan
+    truth_z = label_centres(labels)[:, 2]
+    return ious, np.stack([truth_z, cars.depth, cars.sigma_depth, box_z], axis=1)
 
 
 def refinement_rows(
-    before: Detections,
-    after: Detections,
-    labels: list[KittiObject],
-    P: NDArray,
-    classes: tuple[str, ...],
-    score: float,
+    before: Detections, after: Detections, labels: list[KittiObject], P: NDArray
 ) -> NDArray:
-    """(3D IoU before, after, |z error| before, after) of each matched Car detection at or
-    above ``score`` that the refinement moved (``after`` is ``before`` refined: same order)."""
-    found = match(before, labels, classes)
-    keep = np.flatnonzero(
-        (found >= 0) & (before.cls == 0) & (before.score >= score) & after.refined
-    )
-    if keep.size == 0:
+    """(3D IoU before, after, |z error| before, after) of the matched detections ``before``
+    (``labels[n]`` is car n's) that the refinement moved (``after``: the same cars refined)."""
+    moved = np.flatnonzero(after.refined)
+    if moved.size == 0:
         return np.zeros((0, 4))
-    matched = [labels[g] for g in found[keep]]
-    iou = [oracle_ious(d.select(keep), matched, P)["predicted"][:, 0] for d in (before, after)]
-    dims = np.array([g.dims for g in matched], dtype=np.float64)
-    truth_z = geometry.bottom_to_center(np.array([g.location for g in matched]), dims[:, 0])[:, 2]
-    z_err = [np.abs(d.depth[keep] - truth_z) for d in (before, after)]
-    return np.stack([*iou, *z_err], axis=1)
+    matched = [labels[n] for n in moved]
+    truth_z = label_centres(matched)[:, 2]
+    cars = (before.select(moved), after.select(moved))
+    iou = [oracle_ious(d, matched, P)["predicted"][:, 0] for d in cars]
+    return np.stack([*iou, *(np.abs(d.depth - truth_z) for d in cars)], axis=1)
 
 
 def pair_rows(
-    detections: Detections,
-    pairs: PairConstraints,
-    labels: list[KittiObject],
-    classes: tuple[str, ...],
+    detections: Detections, pairs: PairConstraints, found: NDArray, labels: list[KittiObject]
 ) -> NDArray:
     """(k^v truth, k^v from the two decoded centres, k^v of the pair head), 3 axes each, of
-    the decoded pairs whose two members match two different Car labels."""
-    if not len(pairs):
-        return np.zeros((0, 9))
-    found = match(detections, labels, classes)
+    the decoded pairs whose two members ``found`` (``match``) gives two different Car labels."""
     i, j = pairs.i, pairs.j
     both = (found[i] >= 0) & (found[j] >= 0) & (found[i] != found[j])
     both &= (detections.cls[i] == 0) & (detections.cls[j] == 0)
     if not both.any():
         return np.zeros((0, 9))
     i, j = i[both], j[both]
-    loc = np.array([g.location for g in labels], dtype=np.float64)
-    truth_centre = geometry.bottom_to_center(loc, np.array([g.dims[0] for g in labels]))
-    centre = detections.center
+    truth, centre = label_centres(labels), detections.center
     return np.concatenate(
         [
-            geometry.pair_distance(truth_centre[found[i]], truth_centre[found[j]]),
+            geometry.pair_distance(truth[found[i]], truth[found[j]]),
             geometry.pair_distance(centre[i], centre[j]),
             pairs.distance[both],
         ],
@@ -191,11 +175,11 @@ def pair_rows(
 def pair_table(rows: NDArray) -> dict[str, dict[str, float]]:
     """Per axis of k^v: median |error| of the pair head and of the two centres' difference,
     the share of pairs where the head is closer, and the correlation of the two errors."""
+    if len(rows) < 2:
+        return {}
     out = {}
     for a, axis in enumerate("xyz"):
         truth, own, head = rows[:, a], rows[:, 3 + a], rows[:, 6 + a]
-        if len(rows) < 2:
-            continue
         out[axis] = {
             "pairs": len(rows),
             "head_median_abs_m": float(np.median(np.abs(head - truth))),
@@ -332,23 +316,17 @@ def main(argv: list[str] | None = None) -> int:
         size = (image.shape[1], image.shape[0])
         outputs, affine = detector.infer(image)
         result = detector.postprocess(outputs, affine, size, calib, options)
-        plain = result.detections
-        paired.append(pair_rows(plain, result.pairs, labels, detector.classes))
-        frame_ious, frame_depth = frame_rows(
-            plain, labels, calib.P, detector.classes, size, args.score
-        )
+        found = match(result.detections, labels, detector.classes)
+        keep, matched = matched_cars(result.detections, found, labels, args.score)
+        cars = result.detections.select(keep)
+        frame_ious, frame_depth = frame_rows(cars, matched, calib.P, size)
         for name in ORACLES:
             ious[name].append(frame_ious[name])
         rows.append(frame_depth)
+        paired.append(pair_rows(result.detections, result.pairs, found, labels))
         if detector.refines(replace(options, refine=True)):
-            refined = detector.postprocess(
-                outputs, affine, size, calib, replace(options, refine=True)
-            )
-            moved.append(
-                refinement_rows(
-                    plain, refined.detections, labels, calib.P, detector.classes, args.score
-                )
-            )
+            on = detector.postprocess(outputs, affine, size, calib, replace(options, refine=True))
+            moved.append(refinement_rows(cars, on.detections.select(keep), matched, calib.P))
     joined = {name: np.concatenate(v) for name, v in ious.items()}
     oracles, depth = oracle_table(joined), depth_table(np.concatenate(rows))
     refinement = refinement_table(np.concatenate(moved) if moved else np.zeros((0, 4)))
@@ -356,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     print_tables(oracles, depth, refinement, pairs, len(joined["predicted"]))
     if args.json:
         report = {
-            "model": str(args.model),
+            "model": args.model.name,  # a file name and its hash: no machine's folders
+            "model_sha256": detector.model.info.sha256,
             "data": str(args.data),
             "split": str(args.split),
             "frames": len(frames),

@@ -130,7 +130,8 @@ def match(detections: Detections, labels: list[KittiObject], classes: tuple[str,
     return out
 
 
-def _centres(labels: list[KittiObject]) -> NDArray:
+def label_centres(labels: list[KittiObject]) -> NDArray:
+    """The labels' 3D box centres (n, 3), camera frame."""
     loc = np.array([g.location for g in labels], dtype=np.float64).reshape(-1, 3)
     h = np.array([g.dims[0] for g in labels], dtype=np.float64)
     return geometry.bottom_to_center(loc, h)
@@ -149,7 +150,7 @@ def collect(
     ok = np.flatnonzero(gi >= 0)
     if ok.size == 0:
         return
-    centre = _centres(labels)
+    centre = label_centres(labels)
     truth_uv, _ = geometry.project(calib.P, centre)
     g = gi[ok]
     ratios.depth += list(np.abs(det.depth[ok] - centre[g, 2]) / det.sigma_depth[ok])

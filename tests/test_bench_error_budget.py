@@ -112,15 +112,13 @@ def test_refinement_rows_follow_the_refined_cars_only():
     from dataclasses import replace
 
     labels = _labels([12.0, 20.0, 30.0])
-    exact = _as_detections(labels)
-    labels = [replace(g, bbox=tuple(b)) for g, b in zip(labels, exact.bbox, strict=True)]
-    before = replace(_as_detections(labels, depth_factor=1.1), bbox=exact.bbox)  # 2D as labelled
+    exact, before = _as_detections(labels), _as_detections(labels, depth_factor=1.1)
     # the refinement moved cars 0 and 1: car 0 to its label, car 1 farther off; car 2 kept
     depth = np.array([exact.depth[0], before.depth[1] * 1.05, before.depth[2]])
     after = replace(before, depth=depth, refined=np.array([True, True, False]))
     after = replace(after, location=np.stack([exact.location[0], before.location[1],
                                               before.location[2]]))  # fmt: skip
-    rows = refinement_rows(before, after, labels, P2, ("Car", "Pedestrian", "Cyclist"), 0.2)
+    rows = refinement_rows(before, after, labels, P2)
     assert rows.shape == (2, 4)
     assert np.allclose(rows[:, 2], [1.2, 2.0])  # |z error| before: 10% of the centres' depth
     assert rows[0, 3] < 1e-9 and rows[1, 3] > rows[1, 2]
@@ -131,19 +129,16 @@ def test_refinement_rows_follow_the_refined_cars_only():
 
 
 def test_pair_rows_compare_the_head_with_the_two_centres():
-    from dataclasses import replace
 
     from models.types import PairConstraints
 
     labels = _labels([12.0, 14.0, 30.0])
-    exact = _as_detections(labels)
-    labels = [replace(g, bbox=tuple(b)) for g, b in zip(labels, exact.bbox, strict=True)]
-    found = replace(_as_detections(labels, depth_factor=1.05), bbox=exact.bbox)
+    exact, found = _as_detections(labels), _as_detections(labels, depth_factor=1.05)
     centre = geometry.bottom_to_center(exact.location, exact.dims[:, 0])
     truth = geometry.pair_distance(centre[[0, 1]], centre[[1, 2]])
     head = truth + np.array([[0.1, 0.0, 0.2], [0.1, 0.0, 0.4]])
     pairs = PairConstraints(np.array([0, 1]), np.array([1, 2]), head, np.ones((2, 3)))
-    rows = pair_rows(found, pairs, labels, ("Car", "Pedestrian", "Cyclist"))
+    rows = pair_rows(found, pairs, np.array([0, 1, 2]), labels)
     assert rows.shape == (2, 9)
     assert np.allclose(rows[:, :3], truth) and np.allclose(rows[:, 6:], head)
     assert np.allclose(rows[:, 3:6], geometry.pair_distance(found.center[[0, 1]],
@@ -151,8 +146,8 @@ def test_pair_rows_compare_the_head_with_the_two_centres():
     table = pair_table(rows)
     assert table["z"]["head_median_abs_m"] == pytest.approx(0.3)
     assert table["x"]["pairs"] == 2
-    none = PairConstraints.empty()
-    assert pair_rows(found, none, labels, ("Car",)).shape == (0, 9)
+    assert pair_rows(found, pairs, np.array([0, -1, 2]), labels).shape == (0, 9)  # 1 unmatched
+    assert pair_rows(found, PairConstraints.empty(), np.arange(3), labels).shape == (0, 9)
 
 
 def test_error_budget_end_to_end(tmp_path, capsys):
@@ -170,6 +165,7 @@ def test_error_budget_end_to_end(tmp_path, capsys):
     assert "| oracle (from the label) | 3D@0.5 | 3D@0.7 | BEV@0.5 |" in printed
     report = json.loads(out.read_text())
     assert set(report["oracles"]) == set(ORACLES) and report["cars"] > 0
+    assert report["model"] == DEFAULT_MODEL.name and len(report["model_sha256"]) == 64
     assert 0 <= report["refinement"]["cars"] <= report["cars"]
     assert set(report["pairs"]) <= {"x", "y", "z"}
     shares = report["oracles"]

@@ -70,10 +70,10 @@ def test_perfect_pairs_have_zero_error():
     ]  # fmt: skip
     gi = match(dets, labels, LAYOUT.classes)
     assert sorted(gi.tolist()) == [0, 1, 2, 3]
-    from monopair.calibrate import _centres
+    from monopair.calibrate import label_centres
 
     ratios = Ratios()
-    _collect_pairs(pairs, gi, _centres(labels), ratios)
+    _collect_pairs(pairs, gi, label_centres(labels), ratios)
     assert len(ratios.pair) == len(pairs) > 0
     np.testing.assert_allclose(ratios.pair, 0.0, atol=1e-3)
 
