@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.environment import cpu_facts, library_versions
+from bench.environment import EXACT_INT8_CHOICES, add_exact_int8_argument, library_versions
 from bench.quantize import calibration_batches, split_images
+from models.cpu import cpu_facts
 from models.runtime import OnnxModel, RuntimeOptions
 
 
@@ -84,20 +85,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=40)
     parser.add_argument("--per-round", type=int, default=10, help="timed runs per file a round")
     parser.add_argument("--warmup", type=int, default=3, help="untimed runs per file first")
-    parser.add_argument(
-        "--exact-int8-b",
-        action="store_true",
-        help="B's session with exact int8 products (RuntimeOptions.exact_int8): give one file "
-        "twice to time what exact products cost on a CPU without VNNI",
-    )
+    # one file twice with --exact-int8-a off --exact-int8-b on: what exact products cost
+    add_exact_int8_argument(parser, "--exact-int8-a", "A's")
+    add_exact_int8_argument(parser, "--exact-int8-b", "B's")
     parser.add_argument("--json", default=None, help="write the summary here")
     args = parser.parse_args(argv)
 
     # the service's defaults: no spinning, so neither session's idle threads slow the other
     options = RuntimeOptions(allow_spinning=False)
     models = [
-        OnnxModel(args.model_a, options),
-        OnnxModel(args.model_b, replace(options, exact_int8=args.exact_int8_b)),
+        OnnxModel(path, replace(options, exact_int8=EXACT_INT8_CHOICES[choice]))
+        for path, choice in ((args.model_a, args.exact_int8_a), (args.model_b, args.exact_int8_b))
     ]
     layouts = {(m.layout.input_width, m.layout.input_height) for m in models}
     if len(layouts) != 1:
@@ -119,7 +117,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if args.json:
         report = {"model_a": args.model_a, "model_b": args.model_b, "frames": len(batches),
-                  "per_round": args.per_round, "exact_int8_b": args.exact_int8_b,
+                  "per_round": args.per_round, "exact_int8_a": models[0].exact_int8,
+                  "exact_int8_b": models[1].exact_int8,
                   "libraries": library_versions(), "cpu": cpu_facts()} | summary  # fmt: skip
         Path(args.json).write_text(json.dumps(report, indent=1))
     return 0

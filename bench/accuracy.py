@@ -33,12 +33,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from bench.environment import cpu_facts, library_versions
+from bench.environment import EXACT_INT8_CHOICES, add_exact_int8_argument, library_versions
 from kitti.dataset import KittiDataset
 from kitti.evaluate import evaluate_kitti
 from kitti.io import KittiObject
 from kitti.iou import box2d_overlap_matrix
 from kitti.stats import PairStats
+from models.cpu import cpu_facts
 from models.runtime import DEFAULT_MODEL, RuntimeOptions
 from models.types import Calibration, Detections, PairConstraints
 from monopair.images import decode_image
@@ -353,17 +354,13 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="refine with one sigma^k per pair, the mean of its three (the paper's scalar form)",
     )
-    parser.add_argument(
-        "--exact-int8",
-        action="store_true",
-        help="exact int8 products on x86 CPUs without VNNI (RuntimeOptions.exact_int8)",
-    )
+    add_exact_int8_argument(parser)
     args = parser.parse_args(argv)
 
     ds = KittiDataset(Path(args.data))
     frames = ds.frames(args.split)[: args.limit] if args.limit else ds.frames(args.split)
     kind = ScalarPairSigmaDetector if args.scalar_pair_sigma else Detector
-    runtime = RuntimeOptions(exact_int8=args.exact_int8)
+    runtime = RuntimeOptions(exact_int8=EXACT_INT8_CHOICES[args.exact_int8])
     detector = kind(args.model or DEFAULT_MODEL, runtime)
     off, on, times = run_detector(
         ds, frames, detector, args.score_threshold, jpeg_quality=args.jpeg
@@ -423,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
                     "score_threshold": args.score_threshold,
                     "jpeg_quality": args.jpeg,
                     "scalar_pair_sigma": args.scalar_pair_sigma,
-                    "exact_int8": args.exact_int8,
+                    "exact_int8": detector.model.exact_int8,  # as the session ran
                     "refinement_off": report_off,
                     "refinement_on": report_on,
                     "by_pair_count": {

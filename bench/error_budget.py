@@ -1,7 +1,8 @@
 """Where a model's 3D error comes from: each part of its boxes replaced by the truth in turn.
 
     python -m bench.error_budget --data data/kitti_synth_v2 --split val \
-        [--model models/weights/monopair_lite_int8.onnx] [--limit N] [--json out.json]
+        [--model models/weights/monopair_lite_int8.onnx] [--limit N] [--exact-int8 auto|on|off] \
+        [--json out.json]
 
 For every Car detection at or above ``--score`` that matches a label (same class, 2D IoU >=
 0.5, ``monopair.calibrate.match``), refinement off, rendered frames at their own depth scale:
@@ -18,7 +19,9 @@ For every Car detection at or above ``--score`` that matches a label (same class
    is about as good and its errors are independent).
 3. **Refinement table**: the same cars the pair refinement moved (refinement on, the model's
    solve and pair threshold), before and after: their share at 3D IoU 0.5 / 0.7 and median
-   |z error|, and the share whose depth error it lowered.
+   |z error|, and the share whose depth error it lowered; then the same solve with an oracle
+   pair head (``label_pairs``: the labels' k^v, with the head's sigma^k and with 0.1 m): how
+   much a better pair head could give with these unaries.
 4. **Pair table**: for the decoded pairs of two matched cars, each axis of k^v (eq. 5, in the
    pair's local frame) as the pair head reads it and as the difference of the two cars' own
    decoded centres gives it, against the labels' k^v. The refinement can only gain where
@@ -40,17 +43,21 @@ from kitti.dataset import KittiDataset
 from kitti.io import KittiObject
 from kitti.iou import bev_and_3d_iou
 from models import geometry
-from models.runtime import DEFAULT_MODEL
+from models.cpu import cpu_facts
+from models.runtime import DEFAULT_MODEL, RuntimeOptions
 from models.types import Detections, PairConstraints
 from monopair.calibrate import label_centres, match
 from monopair.images import decode_image
 from monopair.pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
 
-from .environment import cpu_facts, library_versions
+from .environment import EXACT_INT8_CHOICES, add_exact_int8_argument, library_versions
 
 ORACLES = ("predicted", "depth", "centre_uv", "dimensions", "yaw", "depth+centre_uv",
            "all_but_depth")  # fmt: skip
 DEPTH_BINS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 80.0)
+# the refinement again with an oracle pair head (``label_pairs``): its sigma^k (m; None: the
+# head's own) per variant
+LABEL_PAIR_SIGMAS = {"label_kv_head_sigma": None, "label_kv_sigma_0.1m": 0.1}
 
 
 def box_height_depth(
@@ -150,17 +157,45 @@ def refinement_rows(
     return np.stack([*iou, *(np.abs(d.depth - truth_z) for d in cars)], axis=1)
 
 
+def matched_pairs(detections: Detections, pairs: PairConstraints, found: NDArray) -> NDArray:
+    """Mask of the decoded pairs whose two members ``found`` (``match``) gives two different
+    labels, both detected as Car."""
+    i, j = pairs.i, pairs.j
+    both = (found[i] >= 0) & (found[j] >= 0) & (found[i] != found[j])
+    return both & (detections.cls[i] == 0) & (detections.cls[j] == 0)
+
+
+def label_pairs(
+    detections: Detections,
+    pairs: PairConstraints,
+    found: NDArray,
+    labels: list[KittiObject],
+    sigma: float | None = None,
+) -> PairConstraints:
+    """``pairs`` with the labels' k^v (eq. 3) wherever both members match a Car label
+    (``matched_pairs``), and there sigma^k ``sigma`` m on every axis (None: the head's): the
+    pair head an oracle would be. Other pairs keep the head's reading."""
+    both = matched_pairs(detections, pairs, found)
+    if not both.any():
+        return pairs
+    truth = label_centres(labels)
+    i, j = pairs.i[both], pairs.j[both]
+    distance, spread = pairs.distance.copy(), pairs.sigma.copy()
+    distance[both] = geometry.pair_distance(truth[found[i]], truth[found[j]])
+    if sigma is not None:
+        spread[both] = sigma
+    return replace(pairs, distance=distance, sigma=spread)
+
+
 def pair_rows(
     detections: Detections, pairs: PairConstraints, found: NDArray, labels: list[KittiObject]
 ) -> NDArray:
     """(k^v truth, k^v from the two decoded centres, k^v of the pair head), 3 axes each, of
     the decoded pairs whose two members ``found`` (``match``) gives two different Car labels."""
-    i, j = pairs.i, pairs.j
-    both = (found[i] >= 0) & (found[j] >= 0) & (found[i] != found[j])
-    both &= (detections.cls[i] == 0) & (detections.cls[j] == 0)
+    both = matched_pairs(detections, pairs, found)
     if not both.any():
         return np.zeros((0, 9))
-    i, j = i[both], j[both]
+    i, j = pairs.i[both], pairs.j[both]
     truth, centre = label_centres(labels), detections.center
     return np.concatenate(
         [
@@ -250,6 +285,7 @@ def print_tables(
     oracles: dict[str, dict[str, float]],
     depth: list[dict],
     refined: dict,
+    label_refined: dict[str, dict],
     pairs: dict[str, dict[str, float]],
     cars: int,
 ) -> None:
@@ -272,13 +308,18 @@ def print_tables(
             f"{e['sigma_z_coverage_1sigma']:.3f} | {box} |"
         )
     if refined["cars"]:
-        print(
-            f"\nRefined by the pair graph: {refined['cars']} of these cars; 3D@0.5 "
-            f"{refined['3d@0.5_before']:.3f} -> {refined['3d@0.5_after']:.3f}, 3D@0.7 "
-            f"{refined['3d@0.7_before']:.3f} -> {refined['3d@0.7_after']:.3f}, median |z error| "
-            f"{refined['median_abs_z_before_m']:.2f} -> {refined['median_abs_z_after_m']:.2f} m, "
-            f"lowered for {refined['z_error_lowered']:.1%}"
-        )
+        print(f"\nRefined by the pair graph: {refined['cars']} of these cars\n"
+              "| pair head | 3D@0.5 | 3D@0.7 | median abs z error (m) | z error lowered |\n"
+              "|---|---|---|---|---|")  # fmt: skip
+        heads = {"the network's": refined} | label_refined
+        for name, e in heads.items():
+            if e["cars"]:
+                print(
+                    f"| {name} | {e['3d@0.5_before']:.3f} -> {e['3d@0.5_after']:.3f} | "
+                    f"{e['3d@0.7_before']:.3f} -> {e['3d@0.7_after']:.3f} | "
+                    f"{e['median_abs_z_before_m']:.2f} -> {e['median_abs_z_after_m']:.2f} | "
+                    f"{e['z_error_lowered']:.1%} |"
+                )
     if pairs:
         n = pairs["x"]["pairs"]
         print(f"\n| k^v axis ({n} pairs of matched cars) | pair head median abs err (m) "
@@ -300,9 +341,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--score", type=float, default=0.2, help="cars at or above this score")
     parser.add_argument("--depth-scale", type=float, default=RENDERED_DEPTH_SCALE,
                         help="1 for renderings (default); the model's own for photographs")  # fmt: skip
+    add_exact_int8_argument(parser)
     parser.add_argument("--json", type=Path, help="write the tables here")
     args = parser.parse_args(argv)
-    detector = Detector(args.model)
+    detector = Detector(args.model, RuntimeOptions(exact_int8=EXACT_INT8_CHOICES[args.exact_int8]))
     ds = KittiDataset(args.data)
     frames = ds.frames(args.split)[: args.limit]
     options = PipelineOptions(
@@ -310,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ious: dict[str, list[NDArray]] = {name: [] for name in ORACLES}
     rows, moved, paired = [], [], []
+    oracle_moved: dict[str, list[NDArray]] = {name: [] for name in LABEL_PAIR_SIGMAS}
     for frame in tqdm(frames, desc="frames", unit="frame"):
         image = decode_image(ds.image_path(frame).read_bytes())
         calib, labels = ds.calib(frame).camera, ds.label(frame)
@@ -327,11 +370,21 @@ def main(argv: list[str] | None = None) -> int:
         if detector.refines(replace(options, refine=True)):
             on = detector.postprocess(outputs, affine, size, calib, replace(options, refine=True))
             moved.append(refinement_rows(cars, on.detections.select(keep), matched, calib.P))
+            for name, sigma in LABEL_PAIR_SIGMAS.items():
+                oracle = label_pairs(result.detections, result.pairs, found, labels, sigma)
+                refined, _ = detector.refine(result.detections, oracle, calib)
+                oracle_moved[name].append(
+                    refinement_rows(cars, refined.select(keep), matched, calib.P)
+                )
     joined = {name: np.concatenate(v) for name, v in ious.items()}
     oracles, depth = oracle_table(joined), depth_table(np.concatenate(rows))
     refinement = refinement_table(np.concatenate(moved) if moved else np.zeros((0, 4)))
+    label_refinement = {
+        name: refinement_table(np.concatenate(v) if v else np.zeros((0, 4)))
+        for name, v in oracle_moved.items()
+    }
     pairs = pair_table(np.concatenate(paired))
-    print_tables(oracles, depth, refinement, pairs, len(joined["predicted"]))
+    print_tables(oracles, depth, refinement, label_refinement, pairs, len(joined["predicted"]))
     if args.json:
         report = {
             "model": args.model.name,  # a file name and its hash: no machine's folders
@@ -341,10 +394,12 @@ def main(argv: list[str] | None = None) -> int:
             "frames": len(frames),
             "score": args.score,
             "depth_scale": args.depth_scale,
+            "exact_int8": detector.model.exact_int8,  # as the session ran
             "cars": len(joined["predicted"]),
             "oracles": oracles,
             "depth": depth,
             "refinement": refinement,
+            "refinement_label_pairs": label_refinement,
             "pairs": pairs,
             "libraries": library_versions(),
             "cpu": cpu_facts(),

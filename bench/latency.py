@@ -50,8 +50,9 @@ import numpy as np
 import onnx
 from numpy.typing import NDArray
 
-from bench.environment import cpu_facts, library_versions
+from bench.environment import library_versions
 from kitti.dataset import KittiDataset
+from models.cpu import cpu_facts
 from models.decode import PEAK_INDICES, PEAK_SCORES, decode
 from models.layout import Layout
 from models.preprocess import letterbox_affine, to_network_input

@@ -14,6 +14,7 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
+from .cpu import int8_products_saturate
 from .decode import DEFAULT_SCORE_THRESHOLD, SigmaScale
 from .layout import Layout, LayoutMismatch, check_compatible
 
@@ -44,13 +45,19 @@ class RuntimeOptions:
     # after every run (docs/performance.md).
     stop_spinning_after_run: bool = True
     dynamic_block_base: int = 0  # > 0: ORT splits parallel loops into shrinking blocks
-    # Exact int8 products on x86 CPUs without VNNI, where ONNX Runtime's u8 x s8 kernels sum
-    # pairs of products in a saturating int16 (there the Car M+H BEV/3D sum of the served
-    # file was 4.16 lower; README "The int8 file's numbers depend on the CPU"):
-    # ``session.x64quantprecision`` makes them u8 x u8, exact and slower. With VNNI the outputs
-    # are bit-identical and inference took 1.71x as long (session 39, ``bench.ab FILE FILE
-    # --exact-int8-b``): never worth it there. Off: untried on a CPU without VNNI.
-    exact_int8: bool = False
+    # Exact int8 products (``session.x64quantprecision``: u8 x u8 kernels). On x86 CPUs
+    # without VNNI ONNX Runtime's u8 x s8 kernels sum pairs of products in a saturating int16,
+    # and the served file's Car M+H BEV/3D sum was 3.6 lower on rendered val (2.4 refined);
+    # exact, it scores as with VNNI to the last digit, for ~1.1x the inference time
+    # (session 40, ``bench.ab FILE FILE --exact-int8-b``). With VNNI the outputs are
+    # bit-identical and it took 1.71x as long (session 39). None: exact where the products
+    # would saturate (``models.cpu.int8_products_saturate``), so the model card's numbers are
+    # what every CPU gives; True / False force it.
+    exact_int8: bool | None = None
+
+    def exact_int8_active(self) -> bool:
+        """Whether sessions made with these options multiply int8 exactly by request."""
+        return int8_products_saturate() if self.exact_int8 is None else self.exact_int8
 
 
 @dataclass
@@ -205,7 +212,7 @@ def _session_options(options: RuntimeOptions) -> ort.SessionOptions:
         so.add_session_config_entry("session.force_spinning_stop", "1")
     if options.dynamic_block_base > 0:
         so.add_session_config_entry("session.dynamic_block_base", str(options.dynamic_block_base))
-    if options.exact_int8:
+    if options.exact_int8_active():
         so.add_session_config_entry("session.x64quantprecision", "1")
     if options.optimized_model_path:
         so.optimized_model_filepath = options.optimized_model_path
@@ -221,6 +228,7 @@ class OnnxModel:
         path = Path(path)
         if not path.is_file():
             raise ModelError(f"model file not found: {path}")
+        self.exact_int8 = options.exact_int8_active()
         try:
             self.session = ort.InferenceSession(
                 str(path), _session_options(options), providers=["CPUExecutionProvider"]

@@ -118,12 +118,13 @@ class Predictor:
 
     def load(self) -> None:
         """Load the ONNX model and warm it up (blocking; the lifespan runs it in a thread)."""
+        exact_int8 = self.settings.exact_int8
         try:
             runtime = RuntimeOptions(
                 intra_op_threads=self.plan.intra_op_threads,
                 inter_op_threads=1,
                 allow_spinning=self.settings.allow_spinning,
-                exact_int8=self.settings.exact_int8,
+                exact_int8=None if exact_int8 == "auto" else exact_int8,
             )
             detector = Detector(self.settings.model_path, runtime)
             self._warm_up(detector)
@@ -165,7 +166,8 @@ class Predictor:
                 "intra_op_threads": self.plan.intra_op_threads,
                 "cpus": self.plan.cpus,
                 "queue_limit": self.settings.queue_limit,
-                "exact_int8": self.settings.exact_int8,
+                "exact_int8": self.detector.model.exact_int8,  # as the session runs
+                "exact_int8_setting": self.settings.exact_int8,
             }
         }
 

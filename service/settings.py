@@ -6,6 +6,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -26,7 +27,9 @@ class ServiceSettings(BaseSettings):
     )
     intra_op_threads: int = Field(default=0, ge=0, description="ORT intra-op threads (0: derive)")
     allow_spinning: bool = False  # ORT busy-waiting burns CPU other requests could use
-    exact_int8: bool = False  # RuntimeOptions.exact_int8: for x86 CPUs without VNNI
+    # RuntimeOptions.exact_int8: "auto" multiplies int8 exactly on x86 CPUs without VNNI,
+    # whose products saturate otherwise (models.cpu); true / false force it
+    exact_int8: Literal["auto"] | bool = "auto"
     queue_limit: int = Field(
         default=8, ge=0, description="requests waiting for a worker, past it 503"
     )

@@ -10,6 +10,7 @@ from bench.error_budget import (
     ORACLES,
     box_height_depth,
     depth_table,
+    label_pairs,
     main,
     oracle_ious,
     oracle_table,
@@ -150,8 +151,40 @@ def test_pair_rows_compare_the_head_with_the_two_centres():
     assert pair_rows(found, PairConstraints.empty(), np.arange(3), labels).shape == (0, 9)
 
 
+def test_label_pairs_give_the_solver_the_labels_geometry():
+    from dataclasses import replace
+
+    from models.types import Calibration, PairConstraints
+    from solver.refine import refine
+
+    labels = _labels([12.0, 14.0, 30.0])
+    exact = _as_detections(labels)
+    off = _as_detections(labels, depth_factor=1.1)  # every car 10% too far
+    # car 0 sure of its (wrong) depth: the solver moves car 1 under the true pair geometry
+    off = replace(off, depth=np.array([exact.depth[0], off.depth[1], off.depth[2]]),
+                  sigma_depth=np.array([0.05, 3.0, 3.0]))  # fmt: skip
+    centre = geometry.bottom_to_center(exact.location, exact.dims[:, 0])
+    truth = geometry.pair_distance(centre[[0, 1]], centre[[1, 2]])
+    head = truth + np.array([[0.5, 0.1, 2.0], [0.5, 0.1, 2.0]])
+    pairs = PairConstraints(np.array([0, 1]), np.array([1, 2]), head, np.full((2, 3), 0.8))
+    found = np.array([0, 1, -1])  # car 2 unmatched: its pair keeps the head's reading
+    oracle = label_pairs(off, pairs, found, labels, sigma=0.1)
+    assert np.allclose(oracle.distance[0], truth[0]) and np.allclose(oracle.distance[1], head[1])
+    assert np.allclose(oracle.sigma, [[0.1] * 3, [0.8] * 3])
+    assert np.allclose(pairs.distance, head)  # the input is not written to
+    kept = label_pairs(off, pairs, found, labels)  # the head's sigma^k
+    assert np.allclose(kept.sigma, 0.8) and np.allclose(kept.distance[0], truth[0])
+    assert label_pairs(off, pairs, np.array([-1, -1, -1]), labels) is pairs
+    one = PairConstraints(pairs.i[:1], pairs.j[:1], pairs.distance[:1], pairs.sigma[:1])
+    with_head, _ = refine(off, one, Calibration(P2))
+    with_label, _ = refine(off, label_pairs(off, one, found, labels, 0.1), Calibration(P2))
+    err = [abs(d.depth[1] - exact.depth[1]) for d in (off, with_head, with_label)]
+    assert err[2] < 0.2 < err[0] and err[2] < err[1]
+
+
 def test_error_budget_end_to_end(tmp_path, capsys):
     """python -m bench.error_budget on a few rendered frames with the embedded model."""
+    from models.cpu import int8_products_saturate
     from models.runtime import DEFAULT_MODEL
     from monopair.cli import main as cli_main
 
@@ -166,7 +199,11 @@ def test_error_budget_end_to_end(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert set(report["oracles"]) == set(ORACLES) and report["cars"] > 0
     assert report["model"] == DEFAULT_MODEL.name and len(report["model_sha256"]) == 64
+    assert report["exact_int8"] is int8_products_saturate() and "vnni" in report["cpu"]
     assert 0 <= report["refinement"]["cars"] <= report["cars"]
+    oracle_heads = report["refinement_label_pairs"]
+    assert set(oracle_heads) == {"label_kv_head_sigma", "label_kv_sigma_0.1m"}
+    assert all(v["cars"] == report["refinement"]["cars"] for v in oracle_heads.values())
     assert set(report["pairs"]) <= {"x", "y", "z"}
     shares = report["oracles"]
     assert shares["depth+centre_uv"]["3d@0.5"] >= shares["predicted"]["3d@0.5"]

@@ -569,22 +569,21 @@ def test_exact_int8_reaches_the_session_and_changes_outputs_only_where_products_
     """``exact_int8`` sets ORT's ``session.x64quantprecision``. The served int8 file then gives
     the same outputs on CPUs whose int8 products are exact anyway (VNNI, or not x86), and
     other outputs on x86 CPUs without VNNI, whose u8 x s8 kernels saturate."""
-    import platform
-
-    from bench.environment import cpu_facts
+    from models.cpu import int8_products_saturate
     from models.runtime import DEFAULT_MODEL, RuntimeOptions, _session_options
 
     so = _session_options(RuntimeOptions(exact_int8=True))
     assert so.get_session_config_entry("session.x64quantprecision") == "1"
+    native = _session_options(RuntimeOptions(exact_int8=False))
     with pytest.raises(RuntimeError, match="does not have configuration"):
-        _session_options(RuntimeOptions()).get_session_config_entry("session.x64quantprecision")
+        native.get_session_config_entry("session.x64quantprecision")
     if not DEFAULT_MODEL.exists():
         pytest.skip("default model not present")
-    plain = OnnxModel(DEFAULT_MODEL, RuntimeOptions(allow_spinning=False))
+    plain = OnnxModel(DEFAULT_MODEL, RuntimeOptions(allow_spinning=False, exact_int8=False))
     exact = OnnxModel(DEFAULT_MODEL, RuntimeOptions(allow_spinning=False, exact_int8=True))
     batch = _batches(plain, 1, seed=3)[0]
     want, got = plain.run(batch), exact.run(batch)
-    saturating = platform.machine() in ("x86_64", "AMD64") and cpu_facts()["vnni"] is False
+    saturating = int8_products_saturate()
     same = all(np.array_equal(got[n], want[n]) for n in ("heatmap", "depth", "dimensions"))
     assert same != saturating
 
@@ -649,6 +648,7 @@ def test_ab_cli_times_two_files_on_rendered_frames(tiny_model, tmp_path):
     """python -m bench.ab A B: a summary JSON of the rounds asked for, on the frames asked
     for."""
     from bench.ab import main as ab_main
+    from models.cpu import int8_products_saturate
     from monopair.cli import main as cli_main
 
     root = tmp_path / "d"
@@ -660,10 +660,12 @@ def test_ab_cli_times_two_files_on_rendered_frames(tiny_model, tmp_path):
     assert report["rounds"] == 3 and report["frames"] == 2 and report["per_round"] == 2
     assert report["a_median_ms"] > 0 and report["b_median_ms"] > 0
     assert 0 <= report["b_faster_rounds"] <= 3
-    assert report["exact_int8_b"] is False
-    assert ab_main([*args, "--rounds", "1", "--per-round", "1", "--exact-int8-b", "--json",
-                    str(out)]) == 0  # fmt: skip
-    assert json.loads(out.read_text())["exact_int8_b"] is True
+    saturating = int8_products_saturate()  # auto, both: exact where products saturate
+    assert report["exact_int8_a"] is report["exact_int8_b"] is saturating
+    assert ab_main([*args, "--rounds", "1", "--per-round", "1", "--exact-int8-a", "off",
+                    "--exact-int8-b", "on", "--json", str(out)]) == 0  # fmt: skip
+    report = json.loads(out.read_text())
+    assert report["exact_int8_a"] is False and report["exact_int8_b"] is True
 
 
 def _int8_weights(proto: onnx.ModelProto) -> list[np.ndarray]:

@@ -33,6 +33,7 @@ import pytest
 import uvicorn
 
 from kitti.io import parse_camera, parse_label_line
+from models.cpu import int8_products_saturate
 from models.layout import CLASSES
 from models.runtime import DEFAULT_MODEL, RuntimeOptions
 from monopair.images import decode_image
@@ -505,7 +506,9 @@ def test_model_metadata(client: httpx.Client, library: Detector, model_path: Pat
     }
     assert [b["name"] for b in meta["branches"]] == [b.name for b in library.layout.branches]
     assert meta["runtime"]["workers"] * meta["runtime"]["intra_op_threads"] <= service_cpus()
-    assert meta["runtime"]["exact_int8"] is False  # MONOPAIR_EXACT_INT8: CPUs without VNNI
+    # MONOPAIR_EXACT_INT8 auto: exact int8 products where the CPU's would saturate
+    assert meta["runtime"]["exact_int8_setting"] == "auto"
+    assert meta["runtime"]["exact_int8"] is int8_products_saturate()
     info = library.model.info
     assert meta["score_threshold"] == info.score_threshold
     assert meta["depth_confidence"] == info.depth_confidence
@@ -894,23 +897,28 @@ def test_cli_flags_override_environment(monkeypatch: pytest.MonkeyPatch) -> None
     assert main(too_many) == 2  # refused before anything starts
 
 
+@pytest.mark.parametrize("setting", ["true", "false", "auto"])
 def test_exact_int8_setting_reaches_the_model_session(
-    model_path: Path, monkeypatch: pytest.MonkeyPatch
+    model_path: Path, monkeypatch: pytest.MonkeyPatch, setting: str
 ) -> None:
-    """MONOPAIR_EXACT_INT8=true: the detector's session multiplies int8 exactly where the CPU
-    would saturate (RuntimeOptions.exact_int8), and /v1/model says so."""
-    monkeypatch.setenv("MONOPAIR_EXACT_INT8", "true")
+    """MONOPAIR_EXACT_INT8: the detector's session multiplies int8 exactly when told to (true),
+    never (false), or where the CPU's products would saturate (auto), and /v1/model says
+    which."""
+    monkeypatch.setenv("MONOPAIR_EXACT_INT8", setting)
     settings = settings_for(model_path, warmup_runs=0)
-    assert settings.exact_int8
+    exact = {"true": True, "false": False, "auto": int8_products_saturate()}[setting]
     with LiveServer(settings) as live:
         live.wait_ready()
-        session = live.app.state.predictor.detector.model.session
-        assert (
-            session.get_session_options().get_session_config_entry("session.x64quantprecision")
-            == "1"
-        )
+        options = live.app.state.predictor.detector.model.session.get_session_options()
+        if exact:
+            assert options.get_session_config_entry("session.x64quantprecision") == "1"
+        else:
+            with pytest.raises(RuntimeError, match="does not have configuration"):
+                options.get_session_config_entry("session.x64quantprecision")
         with httpx.Client(base_url=live.url, timeout=30) as http:
-            assert http.get("/v1/model").json()["runtime"]["exact_int8"] is True
+            runtime = http.get("/v1/model").json()["runtime"]
+    assert runtime["exact_int8"] is exact
+    assert runtime["exact_int8_setting"] == {"true": True, "false": False}.get(setting, "auto")
 
 
 def test_subprocess_server_memory_flat_and_graceful_shutdown(
