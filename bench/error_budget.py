@@ -195,16 +195,10 @@ def pair_rows(
     both = matched_pairs(detections, pairs, found)
     if not both.any():
         return np.zeros((0, 9))
-    i, j = pairs.i[both], pairs.j[both]
-    truth, centre = label_centres(labels), detections.center
-    return np.concatenate(
-        [
-            geometry.pair_distance(truth[found[i]], truth[found[j]]),
-            geometry.pair_distance(centre[i], centre[j]),
-            pairs.distance[both],
-        ],
-        axis=1,
-    )
+    i, j, centre = pairs.i[both], pairs.j[both], detections.center
+    truth = label_pairs(detections, pairs, found, labels).distance[both]
+    own = geometry.pair_distance(centre[i], centre[j])
+    return np.concatenate([truth, own, pairs.distance[both]], axis=1)
 
 
 def pair_table(rows: NDArray) -> dict[str, dict[str, float]]:
@@ -351,8 +345,8 @@ def main(argv: list[str] | None = None) -> int:
         score_threshold=args.score, refine=False, depth_scale=args.depth_scale
     )
     ious: dict[str, list[NDArray]] = {name: [] for name in ORACLES}
-    rows, moved, paired = [], [], []
-    oracle_moved: dict[str, list[NDArray]] = {name: [] for name in LABEL_PAIR_SIGMAS}
+    rows, paired = [], []
+    moved: dict[str, list[NDArray]] = {name: [] for name in ("served", *LABEL_PAIR_SIGMAS)}
     for frame in tqdm(frames, desc="frames", unit="frame"):
         image = decode_image(ds.image_path(frame).read_bytes())
         calib, labels = ds.calib(frame).camera, ds.label(frame)
@@ -367,24 +361,23 @@ def main(argv: list[str] | None = None) -> int:
             ious[name].append(frame_ious[name])
         rows.append(frame_depth)
         paired.append(pair_rows(result.detections, result.pairs, found, labels))
-        if detector.refines(replace(options, refine=True)):
-            on = detector.postprocess(outputs, affine, size, calib, replace(options, refine=True))
-            moved.append(refinement_rows(cars, on.detections.select(keep), matched, calib.P))
-            for name, sigma in LABEL_PAIR_SIGMAS.items():
-                oracle = label_pairs(result.detections, result.pairs, found, labels, sigma)
-                refined, _ = detector.refine(result.detections, oracle, calib)
-                oracle_moved[name].append(
-                    refinement_rows(cars, refined.select(keep), matched, calib.P)
-                )
+        if detector.refines(replace(options, refine=True)):  # the served solve, then oracles
+            solves = [("served", result.pairs)] + [
+                (name, label_pairs(result.detections, result.pairs, found, labels, sigma))
+                for name, sigma in LABEL_PAIR_SIGMAS.items()
+            ]
+            for name, pairs in solves:
+                refined, _ = detector.refine(result.detections, pairs, calib)
+                moved[name].append(refinement_rows(cars, refined.select(keep), matched, calib.P))
     joined = {name: np.concatenate(v) for name, v in ious.items()}
     oracles, depth = oracle_table(joined), depth_table(np.concatenate(rows))
-    refinement = refinement_table(np.concatenate(moved) if moved else np.zeros((0, 4)))
-    label_refinement = {
+    solved = {
         name: refinement_table(np.concatenate(v) if v else np.zeros((0, 4)))
-        for name, v in oracle_moved.items()
+        for name, v in moved.items()
     }
+    refinement = solved.pop("served")  # what is left: the oracle pair heads
     pairs = pair_table(np.concatenate(paired))
-    print_tables(oracles, depth, refinement, label_refinement, pairs, len(joined["predicted"]))
+    print_tables(oracles, depth, refinement, solved, pairs, len(joined["predicted"]))
     if args.json:
         report = {
             "model": args.model.name,  # a file name and its hash: no machine's folders
@@ -399,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
             "oracles": oracles,
             "depth": depth,
             "refinement": refinement,
-            "refinement_label_pairs": label_refinement,
+            "refinement_label_pairs": solved,
             "pairs": pairs,
             "libraries": library_versions(),
             "cpu": cpu_facts(),
