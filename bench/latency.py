@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 
 from bench.environment import library_versions
 from kitti.dataset import KittiDataset
-from models.cpu import cpu_facts
+from models.cpu import cpu_facts, int8_products_saturate
 from models.decode import PEAK_INDICES, PEAK_SCORES, decode
 from models.layout import Layout
 from models.preprocess import letterbox_affine, to_network_input
@@ -755,6 +755,9 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         if args.int8:
             runs.append(("int8, service defaults", str(args.int8), {}))
             runs.append(("int8, MONOPAIR_ALLOW_SPINNING=true", str(args.int8), spin))
+            if int8_products_saturate():  # what the default's exact int8 products cost here
+                native = {"MONOPAIR_EXACT_INT8": "false"}
+                runs.append(("int8, MONOPAIR_EXACT_INT8=false", str(args.int8), native))
         for name, path, env in runs:
             result = bench_http(path, frames, args.http_requests, env)
             report["http"][name] = result.__dict__ | {"env": env}
