@@ -383,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"detections per frame {np.mean(times['detections']):.2f}, of which refined (paired) {np.mean(times['refined_objects']):.2f}"
     )
-    cpu = cpu_facts()  # an int8 file's numbers differ with and without VNNI (bench.environment)
+    cpu = cpu_facts()  # an int8 file's numbers differ with and without VNNI (models.cpu)
     print(f"CPU: {cpu['model']}, VNNI: {'unknown' if cpu['vnni'] is None else cpu['vnni']}")
     print("\n## Table 6 layout: Car AP40 moderate by ground-truth pair count\n")
     print(table6(groups))

@@ -9,6 +9,7 @@ file's numbers depend on the CPU"), unless the session asks for exact products
 
 from __future__ import annotations
 
+import functools
 import platform
 
 X86_MACHINES = ("x86_64", "AMD64", "i386", "i686")
@@ -35,6 +36,7 @@ def cpu_facts(cpuinfo: str | None = None) -> dict[str, str | bool | None]:
     }
 
 
+@functools.cache  # the CPU does not change under a process: /proc/cpuinfo is read once
 def int8_products_saturate(machine: str | None = None, cpuinfo: str | None = None) -> bool:
     """Whether ONNX Runtime's int8 kernels saturate here: an x86 CPU known to lack VNNI
     (``machine``: ``platform.machine()``'s; ``cpuinfo``: ``/proc/cpuinfo``'s text)."""

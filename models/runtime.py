@@ -49,7 +49,7 @@ class RuntimeOptions:
     # without VNNI ONNX Runtime's u8 x s8 kernels sum pairs of products in a saturating int16,
     # and the served file's Car M+H BEV/3D sum was 3.6 lower on rendered val (2.4 refined);
     # exact, it scores as with VNNI to the last digit, for ~1.1x the inference time
-    # (session 40, ``bench.ab FILE FILE --exact-int8-b``). With VNNI the outputs are
+    # (session 40, ``bench.ab F F --exact-int8-a off --exact-int8-b on``). With VNNI the outputs are
     # bit-identical and it took 1.71x as long (session 39). None: exact where the products
     # would saturate (``models.cpu.int8_products_saturate``), so the model card's numbers are
     # what every CPU gives; True / False force it.
