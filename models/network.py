@@ -300,7 +300,8 @@ class DLA34Backbone(nn.Module):
 BACKBONES = ("dla34", "effnet_lite0", "lite")
 
 
-def _head(cin: int, mid: int, cout: int, bias: float) -> nn.Sequential:
+def branch_head(cin: int, mid: int, cout: int, bias: float) -> nn.Sequential:
+    """One branch's head (paper section 4.1): 3x3 conv, ReLU, 1x1 conv to ``cout`` maps."""
     last = nn.Conv2d(mid, cout, 1)
     nn.init.constant_(last.bias, bias)
     if bias != HEATMAP_PRIOR:
@@ -325,7 +326,7 @@ class MonoPairNet(nn.Module):
         heads = {}
         for branch in layout.branches:
             bias = {"heatmap": HEATMAP_PRIOR, "depth": DEPTH_PRIOR}.get(branch.name, 0.0)
-            heads[branch.name] = _head(
+            heads[branch.name] = branch_head(
                 cfg.feature_channels, cfg.head_channels, branch.channels, bias
             )
         nn.init.constant_(heads["dimensions"][-1].bias, 0.0)

@@ -7,7 +7,7 @@ that image's projection matrix; outputs are in feature-map cells (input / down r
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -97,6 +97,49 @@ def flip_horizontal(objects: Objects3D, P: NDArray, width: int) -> tuple[Objects
     return flipped, P_flipped
 
 
+def object_keypoints(objects: Objects3D, layout: Layout) -> tuple[NDArray, NDArray, NDArray]:
+    """2D box centres (N, 2) and their keypoint cells (N, 2 ints) on the output map, and the
+    indices of the objects that get targets (a box inside the map, a layout class; at most
+    ``layout.max_objects``)."""
+    H, W, d = layout.output_height, layout.output_width, float(layout.down_ratio)
+    box = geometry.clip_boxes(objects.bbox.astype(np.float64) / d, (W, H))
+    bw, bh = box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]
+    center_2d = np.stack([box[:, 0] + box[:, 2], box[:, 1] + box[:, 3]], axis=1) / 2
+    keypoint = np.floor(center_2d).astype(np.int64)
+    valid = (bw > 0) & (bh > 0) & (objects.cls >= 0) & (objects.cls < len(layout.classes))
+    return center_2d, keypoint, np.flatnonzero(valid)[: layout.max_objects]
+
+
+def in_front(objects: Objects3D, P: NDArray) -> NDArray[np.bool_]:
+    """Objects whose 3D centre projects (in front of the camera): those with 3D targets."""
+    uv, depth = geometry.project(P, objects.center)
+    return (depth > geometry.NEAR_PLANE) & np.all(np.isfinite(uv), axis=1)
+
+
+@dataclass(frozen=True)
+class PairTargets:
+    """The labelled pairs of one frame (paper section 3.4): ``members`` (M, 2) object indices,
+    ``keypoint`` (M, 2) the (x, y) cell of the pair's midpoint, ``distance`` (M, 3) k^v."""
+
+    members: NDArray[np.int64]
+    keypoint: NDArray[np.int64]
+    distance: NDArray[np.float64]
+
+
+def pair_targets(objects: Objects3D, P: NDArray, layout: Layout) -> PairTargets:
+    """Pairs among the objects with 3D targets by the circle rule, at most MAX_PAIRS."""
+    center_2d, _, keep = object_keypoints(objects, layout)
+    candidates = keep[in_front(objects, P)[keep]]
+    members = candidates[match_pairs(center_2d[candidates], objects.cls[candidates])]
+    members = members[:MAX_PAIRS].reshape(-1, 2)
+    a, b = members[:, 0], members[:, 1]
+    mid = np.rint(0.5 * (center_2d[a] + center_2d[b])).astype(np.int64)
+    mid[:, 0] = np.clip(mid[:, 0], 0, layout.output_width - 1)
+    mid[:, 1] = np.clip(mid[:, 1], 0, layout.output_height - 1)
+    distance = geometry.pair_distance(objects.center[a], objects.center[b]).reshape(-1, 3)
+    return PairTargets(members=members, keypoint=mid, distance=distance)
+
+
 def encode(
     objects: Objects3D,
     P: NDArray,
@@ -131,16 +174,13 @@ def encode(
         "pair_mask": np.zeros(MAX_PAIRS, np.float32),
         "pair_distance": np.zeros((MAX_PAIRS, 3), np.float32),
     }
+    center_2d, keypoint, keep = object_keypoints(objects, layout)
     box = geometry.clip_boxes(objects.bbox.astype(np.float64) / d, (W, H))
     bw, bh = box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]
-    center_2d = np.stack([box[:, 0] + box[:, 2], box[:, 1] + box[:, 3]], axis=1) / 2
-    keypoint = np.floor(center_2d).astype(np.int64)
-    valid = (bw > 0) & (bh > 0) & (objects.cls >= 0) & (objects.cls < C)
-    keep = np.flatnonzero(valid)[:K]
 
     centers_3d = objects.center
-    uv3d, cam_depth = geometry.project(P, centers_3d)
-    ok_3d = (cam_depth > geometry.NEAR_PLANE) & np.all(np.isfinite(uv3d), axis=1)
+    uv3d, _ = geometry.project(P, centers_3d)
+    ok_3d = in_front(objects, P)
     bins, res = encode_orientation(objects.alpha)
     radius = np.maximum(0, gaussian_radius(np.ceil(bh), np.ceil(bw))).astype(np.int64)
 
@@ -164,13 +204,10 @@ def encode(
         ignore[max(0, int(y1)) : int(np.ceil(y2)) + 1, max(0, int(x1)) : int(np.ceil(x2)) + 1] = 1.0
     t["heatmap_ignore"] = ignore
 
-    if with_3d and len(keep) >= 2:
-        members = keep[ok_3d[keep]]
-        pairs = match_pairs(center_2d[members], objects.cls[members])[:MAX_PAIRS]
-        for p, (a, b) in enumerate(members[pairs]):
-            mid = np.rint(0.5 * (center_2d[a] + center_2d[b])).astype(np.int64)
-            mx, my = np.clip(mid[0], 0, W - 1), np.clip(mid[1], 0, H - 1)
-            t["pair_index"][p] = my * W + mx
-            t["pair_mask"][p] = 1.0
-            t["pair_distance"][p] = geometry.pair_distance(centers_3d[a], centers_3d[b])
+    if with_3d:
+        pairs = pair_targets(objects, P, layout)
+        m = len(pairs.members)
+        t["pair_index"][:m] = pairs.keypoint[:, 1] * W + pairs.keypoint[:, 0]
+        t["pair_mask"][:m] = 1.0
+        t["pair_distance"][:m] = pairs.distance
     return t
