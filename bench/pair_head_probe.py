@@ -15,7 +15,9 @@ the 3D error comes from"). Candidates:
 - ``plain``: the network's pair heads (3x3 + 1x1 per branch) trained from scratch here: the
   control for the others, same data, iterations and schedule;
 - ``context``: one trunk of dilated 3x3 convs for both pair branches (receptive field
-  1 + 2 * sum(dilations) cells), the wider view a pair of cars far apart in the image needs.
+  1 + 2 * sum(dilations) cells), the wider view a pair of cars far apart in the image needs;
+- ``ends``: a diagnostic, not the paper's head: an MLP on the features at the pair keypoint
+  and at both members' keypoints, i.e. what the features hold about the pair at all.
 
 Train-time tool (needs torch); the features of train frames are the ones the network was
 fitted on, so a head can overfit them: val is what is reported.
@@ -44,7 +46,7 @@ from models.network import MonoPairNet, branch_head, normalize
 from models.targets import object_keypoints, pair_targets
 from models.train import load_network
 
-CANDIDATES = ("served", "plain", "context")
+CANDIDATES = ("served", "plain", "context", "ends")
 DEFAULT_DILATIONS = (1, 2, 4, 8, 16)
 SEPARATION_BINS = (0, 25, 50, 100, 200, 10_000)  # input pixels between the two 2D centres
 BATCH = 16
@@ -110,48 +112,72 @@ def extract_features(
     return out
 
 
-class ContextTrunk(nn.Module):
-    """3x3 convs of the given dilations, then a 1x1 to k^v (3) and log sigma^k (channels)."""
+class MapReadout(nn.Module):
+    """A pair head on the map, read at the pair keypoint as the decoder does. ``maps``
+    gives raw (k^v, log sigma^k) maps: the network's two branch heads, or one trunk."""
 
-    def __init__(self, cin: int, mid: int, dilations: tuple[int, ...], sigma_channels: int):
-        super().__init__()
-        layers: list[nn.Module] = []
-        for k, dilation in enumerate(dilations):
-            conv = nn.Conv2d(cin if k == 0 else mid, mid, 3, padding=dilation, dilation=dilation)
-            layers += [conv, nn.ReLU(inplace=True)]
-        last = nn.Conv2d(mid, 3 + sigma_channels, 1)
-        nn.init.normal_(last.weight, std=1e-3)
-        nn.init.constant_(last.bias, 0.0)
-        self.body = nn.Sequential(*layers, last)
-
-    def forward(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.body(feature)
-        return out[:, :3], out[:, 3:]
-
-
-class SeparateHeads(nn.Module):
-    """The network's layout: one head per pair branch."""
-
-    def __init__(self, distance: nn.Module, sigma: nn.Module):
+    def __init__(self, distance: nn.Module, sigma: nn.Module | None = None):
         super().__init__()
         self.distance, self.sigma = distance, sigma
 
-    def forward(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.distance(feature), self.sigma(feature)
+    def forward(
+        self, feature: torch.Tensor, keypoint: torch.Tensor, members: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.sigma is None:
+            out = gather(self.distance(feature), keypoint)
+            return out[..., :3], out[..., 3:]
+        return gather(self.distance(feature), keypoint), gather(self.sigma(feature), keypoint)
+
+
+def context_trunk(cin: int, mid: int, dilations: tuple[int, ...], cout: int) -> nn.Sequential:
+    """3x3 convs of the given dilations, then a 1x1 to ``cout`` maps."""
+    layers: list[nn.Module] = []
+    for k, dilation in enumerate(dilations):
+        conv = nn.Conv2d(cin if k == 0 else mid, mid, 3, padding=dilation, dilation=dilation)
+        layers += [conv, nn.ReLU(inplace=True)]
+    last = nn.Conv2d(mid, cout, 1)
+    nn.init.normal_(last.weight, std=1e-3)
+    nn.init.constant_(last.bias, 0.0)
+    return nn.Sequential(*layers, last)
+
+
+class EndsReadout(nn.Module):
+    """A diagnostic, not the paper's head: k^v from the features at the pair keypoint *and*
+    at both members' keypoints (a shared 3x3 conv, then an MLP on the three cells): what the
+    features hold about a pair when the readout may look at both cars."""
+
+    def __init__(self, cin: int, mid: int, sigma_channels: int):
+        super().__init__()
+        self.local = nn.Sequential(nn.Conv2d(cin, mid, 3, padding=1), nn.ReLU(inplace=True))
+        last = nn.Linear(2 * mid, 3 + sigma_channels)
+        nn.init.normal_(last.weight, std=1e-3)
+        nn.init.constant_(last.bias, 0.0)
+        self.mlp = nn.Sequential(nn.Linear(3 * mid, 2 * mid), nn.ReLU(inplace=True), last)
+
+    def forward(
+        self, feature: torch.Tensor, keypoint: torch.Tensor, members: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        local = self.local(feature)
+        a, b = gather(local, members[..., 0]), gather(local, members[..., 1])
+        # symmetric in the two members, as k^v is
+        cells = torch.cat([gather(local, keypoint), a + b, torch.abs(a - b)], dim=-1)
+        out = self.mlp(cells)
+        return out[..., :3], out[..., 3:]
 
 
 def candidate(name: str, net: MonoPairNet, dilations: tuple[int, ...]) -> nn.Module:
-    """A pair head mapping the feature map to raw (k^v, log sigma^k) maps."""
+    """A pair head: (feature map, pair keypoints (B, M), members' keypoints (B, M, 2)) ->
+    raw (k^v, log sigma^k) per pair, (B, M, 3) and (B, M, sigma channels)."""
     sigma_channels = net.layout.branch("sigma_pair").channels
     cin, mid = net.cfg.feature_channels, net.cfg.head_channels
     if name == "served":
-        return SeparateHeads(net.heads["pair_distance"], net.heads["sigma_pair"])
+        return MapReadout(net.heads["pair_distance"], net.heads["sigma_pair"])
     if name == "plain":
-        return SeparateHeads(
-            branch_head(cin, mid, 3, 0.0), branch_head(cin, mid, sigma_channels, 0.0)
-        )
+        return MapReadout(branch_head(cin, mid, 3, 0.0), branch_head(cin, mid, sigma_channels, 0.0))
     if name == "context":
-        return ContextTrunk(cin, mid, dilations, sigma_channels)
+        return MapReadout(context_trunk(cin, mid, dilations, 3 + sigma_channels))
+    if name == "ends":
+        return EndsReadout(cin, mid, sigma_channels)
     raise ValueError(f"unknown candidate {name!r}; choose from {CANDIDATES}")
 
 
@@ -159,13 +185,15 @@ def _batch_targets(pairs: PairSet, frames: NDArray[np.int64]):
     rows = [pairs.of(int(f)) for f in frames]
     width = max(1, max(len(r) for r in rows))
     index = torch.zeros(len(frames), width, dtype=torch.long)
+    members = torch.zeros(len(frames), width, 2, dtype=torch.long)
     mask = torch.zeros(len(frames), width)
     target = torch.zeros(len(frames), width, 3)
     for b, r in enumerate(rows):
         index[b, : len(r)] = torch.from_numpy(pairs.keypoint[r])
+        members[b, : len(r)] = torch.from_numpy(pairs.members[r])
         mask[b, : len(r)] = 1.0
         target[b, : len(r)] = torch.from_numpy(pairs.distance[r]).float()
-    return index, mask, target
+    return index, members, mask, target
 
 
 def train_head(
@@ -195,9 +223,10 @@ def train_head(
             frames = np.sort(order[s : s + BATCH])
             for group in opt.param_groups:
                 group["lr"] = lr * (0.1 if len(losses) >= 0.8 * iterations else 1.0)
-            index, mask, target = _batch_targets(pairs, frames)
-            k_raw, log_sigma = model(torch.from_numpy(features[frames].astype(np.float32)))
-            loss = uncertainty_l1(gather(k_raw, index), target, gather(log_sigma, index), mask)
+            index, members, mask, target = _batch_targets(pairs, frames)
+            feature = torch.from_numpy(features[frames].astype(np.float32))
+            k_raw, log_sigma = model(feature, index, members)
+            loss = uncertainty_l1(k_raw, target, log_sigma, mask)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -222,10 +251,10 @@ def predict(
         for f in np.unique(pairs.frame):
             rows = pairs.of(int(f))
             feature = torch.from_numpy(features[f : f + 1].astype(np.float32))
-            k_raw, log_sigma = model(feature)
             index = torch.from_numpy(pairs.keypoint[rows])[None]
-            k_all[rows] = gather(k_raw, index)[0].numpy()
-            sigma_all[rows] = torch.exp(gather(log_sigma, index))[0].numpy()
+            k_raw, log_sigma = model(feature, index, torch.from_numpy(pairs.members[rows])[None])
+            k_all[rows] = k_raw[0].numpy()
+            sigma_all[rows] = torch.exp(log_sigma)[0].numpy()
             ends = torch.from_numpy(pairs.members[rows].T.reshape(-1))[None]  # all a, then b
             depth = torch.exp(-gather(net.heads["depth"](feature), ends))[0, :, 0].numpy()
             offset = gather(net.heads["offset_3d"](feature), ends)[0].numpy()
@@ -299,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--val-split", default="val")
     parser.add_argument("--train-frames", type=int, help="first N train frames (default all)")
     parser.add_argument("--val-frames", type=int, default=1000)
-    parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=CANDIDATES)
+    parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES[:3]), choices=CANDIDATES)
     parser.add_argument("--dilations", type=int, nargs="+", default=list(DEFAULT_DILATIONS))
     parser.add_argument("--iterations", type=int, default=800)
     parser.add_argument("--lr", type=float, default=5e-4)

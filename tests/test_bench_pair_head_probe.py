@@ -104,9 +104,10 @@ def test_a_head_trained_on_features_that_carry_k_learns_it():
     model = candidate("plain", net, (1,))
 
     def error():
+        index, members = torch.zeros(n, 1, dtype=torch.long), torch.zeros(n, 1, 2, dtype=torch.long)
         with torch.no_grad():
-            k, _ = model(torch.from_numpy(features))
-        return float(np.median(np.abs(k[:, :, 0, 0].numpy() - truth)))
+            k, _ = model(torch.from_numpy(features), index, members)
+        return float(np.median(np.abs(k[:, 0].numpy() - truth)))
 
     before = error()
     losses = train_head(model, features, pairs, iterations=300, lr=1e-2, progress=False)
@@ -118,18 +119,33 @@ def test_candidates_are_what_they_say():
     net = MonoPairNet(LAYOUT, TINY, pretrained=False)
     served = candidate("served", net, (1,))
     assert served.distance is net.heads["pair_distance"]  # the checkpoint's own, not a copy
-    feature = torch.zeros(1, 8, 16, 48)
-    for name in ("plain", "context"):
-        k, log_sigma = candidate(name, net, (1, 2, 4))(feature)
-        assert k.shape == (1, 3, 16, 48) and log_sigma.shape == (1, 3, 16, 48)
+    row = torch.arange(8 * 48, 9 * 48)[None]  # every cell of row 8 as a pair keypoint
+    members = torch.stack([row, row], dim=-1)
+    blank = torch.zeros(1, 8, 16, 48)
+    for name in ("plain", "context", "ends"):
+        k, log_sigma = candidate(name, net, (1, 2, 4))(blank, row, members)
+        assert k.shape == (1, 48, 3) and log_sigma.shape == (1, 48, 3)
     # the context trunk's receptive field: a point 1 + 2 * (1 + 2 + 4) = 15 cells wide
     context = candidate("context", net, (1, 2, 4))
     for p in context.parameters():
         torch.nn.init.constant_(p, 0.1)
-    impulse = torch.zeros(1, 8, 16, 48)
+    impulse = blank.clone()
     impulse[0, :, 8, 24] = 1.0
-    reach = (context(impulse)[0][0, 0] != context(feature)[0][0, 0]).nonzero()[:, 1]
+    changed = context(impulse, row, members)[0][0, :, 0] != context(blank, row, members)[0][0, :, 0]
+    reach = changed.nonzero()[:, 0]
     assert reach.min() == 24 - 7 and reach.max() == 24 + 7
+    # the diagnostic reads both members, symmetrically, far outside any head's view
+    ends = candidate("ends", net, (1,))
+    for p in ends.parameters():
+        torch.nn.init.uniform_(p, -0.5, 0.5)
+    far = torch.tensor([[[8 * 48 + 2, 8 * 48 + 45]]])
+    mid = torch.tensor([[8 * 48 + 24]])
+    feature = torch.randn(1, 8, 16, 48)
+    k, _ = ends(feature, mid, far)
+    assert torch.allclose(k, ends(feature, mid, far.flip(-1))[0])
+    moved = feature.clone()
+    moved[0, :, 8, 45] += 1.0  # at member b only
+    assert not torch.allclose(k, ends(moved, mid, far)[0])
     with pytest.raises(ValueError, match="unknown candidate"):
         candidate("wide", net, (1,))
 
