@@ -267,6 +267,12 @@ def predict(
     return k_all, sigma_all, own_all
 
 
+def pair_loss(k: NDArray, sigma: NDArray, truth: NDArray) -> float:
+    """The training loss (eq. 6 per axis of k^v, averaged) of predictions: train against val
+    says how much of a head's fit is memory of the frames it was fitted on."""
+    return float(np.mean(np.sqrt(2.0) * np.abs(k - truth) / sigma + np.log(sigma)))
+
+
 def error_table(k: NDArray, sigma: NDArray, own: NDArray, pairs: PairSet, cls: int = 0) -> dict:
     """Median |error| per axis for the head and the members' own centres, the head's
     sigma^k coverage at 1 / 2 / 3 sigma, and the z errors by 2D separation (class ``cls``)."""
@@ -311,7 +317,8 @@ def cached_features(
     frames = load_frames(data, split, net.layout, limit, progress)
     pairs, P = frame_pairs(frames, net.layout), np.stack([f.P for f in frames])
     key = {"checkpoint": _sha(checkpoint), "data": str(data), "split": split, "frames": len(frames)}
-    meta, path = cache / f"{split}.json", cache / f"{split}_features.npy"
+    name = f"{split}_{len(frames)}"
+    meta, path = cache / f"{name}.json", cache / f"{name}_features.npy"
     if path.exists() and meta.exists() and json.loads(meta.read_text()) == key:
         return np.load(path, mmap_mode="r"), pairs, P
     cache.mkdir(parents=True, exist_ok=True)
@@ -350,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed, "dilations": args.dilations, "candidates": {},
     }  # fmt: skip
     for name in args.candidates:
+        torch.manual_seed(args.seed)  # the same initial weights in every run
         model = candidate(name, net, tuple(args.dilations))
         row: dict = {"parameters": sum(p.numel() for p in model.parameters())}
         if name != "served":
@@ -364,8 +372,10 @@ def main(argv: list[str] | None = None) -> int:
             losses = train_head(model, train[0], train[1], args.iterations, args.lr, args.seed,
                                 progress)  # fmt: skip
             row["train_s"] = round(time.perf_counter() - tic, 1)
-            row["final_train_loss"] = round(float(np.mean(losses[-100:])), 4)
-        row["car"] = error_table(*predict(model, net, *val), val[1])
+            row["train_loss_last_100"] = round(float(np.mean(losses[-100:])), 4)
+        k, sigma, own = predict(model, net, *val)
+        row["val_loss"] = round(pair_loss(k, sigma, val[1].distance), 4)
+        row["car"] = error_table(k, sigma, own, val[1])
         report["candidates"][name] = row
         z = row["car"]["z"]
         print(f"{name}: car pairs {row['car']['pairs']}, median |k^v_z error| head "

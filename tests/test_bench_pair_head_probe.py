@@ -19,8 +19,10 @@ from bench.pair_head_probe import (  # noqa: E402
     error_table,
     frame_pairs,
     main,
+    pair_loss,
     train_head,
 )
+from models.losses import uncertainty_l1  # noqa: E402
 from models.network import MonoPairNet, NetworkConfig  # noqa: E402
 
 LAYOUT = Layout(input_height=64, input_width=192)
@@ -89,6 +91,17 @@ def test_error_table_compares_the_head_with_the_centres_and_counts_coverage():
     assert table["z"]["coverage_1_2_3"] == [round(1 / 3, 3), round(2 / 3, 3), 1.0]
     assert [b["pairs"] for b in table["z_by_separation"]] == [1, 1, 1]
     assert error_table(head, sigma, own, pairs, cls=2) == {"pairs": 0}
+
+
+def test_pair_loss_is_the_training_loss():
+    rng = np.random.default_rng(1)
+    k, truth = rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
+    sigma = rng.uniform(0.2, 3.0, (7, 3))
+    expected = uncertainty_l1(
+        torch.from_numpy(k)[None], torch.from_numpy(truth)[None],
+        torch.log(torch.from_numpy(sigma))[None], torch.ones(1, 7, dtype=torch.float64),
+    )  # fmt: skip
+    assert pair_loss(k, sigma, truth) == pytest.approx(float(expected))
 
 
 def test_a_head_trained_on_features_that_carry_k_learns_it():
@@ -162,8 +175,9 @@ def test_the_command_reports_every_candidate_and_reuses_its_cache(
     assert report["train_frames"] == 4 and report["val_frames"] == 4
     for name, row in report["candidates"].items():
         assert ("train_s" in row) == (name != "served")
+        assert np.isfinite(row["val_loss"])
         assert row["car"]["pairs"] >= 0
-    features = cache / "val_features.npy"
+    features = cache / "val_4_features.npy"
     stamp = features.stat().st_mtime_ns
     assert main([*args, "--candidates", "served"]) == 0
     assert features.stat().st_mtime_ns == stamp  # same checkpoint and frames: not recomputed
