@@ -43,7 +43,7 @@ from models.dataset import Frame, load_frames
 from models.layout import Layout
 from models.losses import gather, uncertainty_l1
 from models.network import MonoPairNet, branch_head, normalize
-from models.targets import object_keypoints, pair_targets
+from models.targets import in_front, object_cells, pair_targets
 from models.train import load_network
 
 CANDIDATES = ("served", "plain", "context", "ends")
@@ -74,8 +74,11 @@ def frame_pairs(frames: list[Frame], layout: Layout) -> PairSet:
     W, d = layout.output_width, float(layout.down_ratio)
     cols: dict[str, list] = {k: [] for k in ("frame", "kp", "members", "k", "sep", "cls")}
     for n, f in enumerate(frames):
-        pairs = pair_targets(f.objects, f.P, layout)
-        center_2d, keypoint, _ = object_keypoints(f.objects, layout)
+        cells = object_cells(f.objects, layout)
+        pairs = pair_targets(
+            f.objects, cells, in_front(*geometry.project(f.P, f.objects.center)), layout
+        )
+        center_2d, keypoint = cells.center, cells.keypoint
         a, b = pairs.members[:, 0], pairs.members[:, 1]
         cols["frame"].append(np.full(len(a), n))
         cols["kp"].append(pairs.keypoint[:, 1] * W + pairs.keypoint[:, 0])

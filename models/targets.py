@@ -97,22 +97,36 @@ def flip_horizontal(objects: Objects3D, P: NDArray, width: int) -> tuple[Objects
     return flipped, P_flipped
 
 
-def object_keypoints(objects: Objects3D, layout: Layout) -> tuple[NDArray, NDArray, NDArray]:
-    """2D box centres (N, 2) and their keypoint cells (N, 2 ints) on the output map, and the
-    indices of the objects that get targets (a box inside the map, a layout class; at most
-    ``layout.max_objects``)."""
+@dataclass(frozen=True)
+class ObjectCells:
+    """Objects on the output map, in cells: boxes clipped to the map (N, 4), their centres
+    (N, 2) and keypoint cells (N, 2 ints), and ``keep``, the indices of the objects that get
+    targets (a box inside the map, a layout class; at most ``layout.max_objects``)."""
+
+    box: NDArray[np.float64]
+    center: NDArray[np.float64]
+    keypoint: NDArray[np.int64]
+    keep: NDArray[np.int64]
+
+
+def object_cells(objects: Objects3D, layout: Layout) -> ObjectCells:
+    """Where each object's targets go on the output map."""
     H, W, d = layout.output_height, layout.output_width, float(layout.down_ratio)
     box = geometry.clip_boxes(objects.bbox.astype(np.float64) / d, (W, H))
     bw, bh = box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]
-    center_2d = np.stack([box[:, 0] + box[:, 2], box[:, 1] + box[:, 3]], axis=1) / 2
-    keypoint = np.floor(center_2d).astype(np.int64)
+    center = np.stack([box[:, 0] + box[:, 2], box[:, 1] + box[:, 3]], axis=1) / 2
     valid = (bw > 0) & (bh > 0) & (objects.cls >= 0) & (objects.cls < len(layout.classes))
-    return center_2d, keypoint, np.flatnonzero(valid)[: layout.max_objects]
+    return ObjectCells(
+        box=box,
+        center=center,
+        keypoint=np.floor(center).astype(np.int64),
+        keep=np.flatnonzero(valid)[: layout.max_objects],
+    )
 
 
-def in_front(objects: Objects3D, P: NDArray) -> NDArray[np.bool_]:
-    """Objects whose 3D centre projects (in front of the camera): those with 3D targets."""
-    uv, depth = geometry.project(P, objects.center)
+def in_front(uv: NDArray, depth: NDArray) -> NDArray[np.bool_]:
+    """Projected 3D centres (``geometry.project``) in front of the camera: the objects that
+    get 3D targets."""
     return (depth > geometry.NEAR_PLANE) & np.all(np.isfinite(uv), axis=1)
 
 
@@ -126,14 +140,16 @@ class PairTargets:
     distance: NDArray[np.float64]
 
 
-def pair_targets(objects: Objects3D, P: NDArray, layout: Layout) -> PairTargets:
-    """Pairs among the objects with 3D targets by the circle rule, at most MAX_PAIRS."""
-    center_2d, _, keep = object_keypoints(objects, layout)
-    candidates = keep[in_front(objects, P)[keep]]
-    members = candidates[match_pairs(center_2d[candidates], objects.cls[candidates])]
+def pair_targets(
+    objects: Objects3D, cells: ObjectCells, with_3d: NDArray[np.bool_], layout: Layout
+) -> PairTargets:
+    """Pairs by the circle rule among the kept objects with 3D targets (``with_3d``, per
+    object), at most MAX_PAIRS."""
+    candidates = cells.keep[with_3d[cells.keep]]
+    members = candidates[match_pairs(cells.center[candidates], objects.cls[candidates])]
     members = members[:MAX_PAIRS].reshape(-1, 2)
     a, b = members[:, 0], members[:, 1]
-    mid = np.rint(0.5 * (center_2d[a] + center_2d[b])).astype(np.int64)
+    mid = np.rint(0.5 * (cells.center[a] + cells.center[b])).astype(np.int64)
     mid[:, 0] = np.clip(mid[:, 0], 0, layout.output_width - 1)
     mid[:, 1] = np.clip(mid[:, 1], 0, layout.output_height - 1)
     distance = geometry.pair_distance(objects.center[a], objects.center[b]).reshape(-1, 3)
@@ -174,13 +190,13 @@ def encode(
         "pair_mask": np.zeros(MAX_PAIRS, np.float32),
         "pair_distance": np.zeros((MAX_PAIRS, 3), np.float32),
     }
-    center_2d, keypoint, keep = object_keypoints(objects, layout)
-    box = geometry.clip_boxes(objects.bbox.astype(np.float64) / d, (W, H))
-    bw, bh = box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]
+    cells = object_cells(objects, layout)
+    center_2d, keypoint, keep = cells.center, cells.keypoint, cells.keep
+    bw, bh = cells.box[:, 2] - cells.box[:, 0], cells.box[:, 3] - cells.box[:, 1]
 
     centers_3d = objects.center
-    uv3d, _ = geometry.project(P, centers_3d)
-    ok_3d = in_front(objects, P)
+    uv3d, cam_depth = geometry.project(P, centers_3d)
+    ok_3d = in_front(uv3d, cam_depth)
     bins, res = encode_orientation(objects.alpha)
     radius = np.maximum(0, gaussian_radius(np.ceil(bh), np.ceil(bw))).astype(np.int64)
 
@@ -205,7 +221,7 @@ def encode(
     t["heatmap_ignore"] = ignore
 
     if with_3d:
-        pairs = pair_targets(objects, P, layout)
+        pairs = pair_targets(objects, cells, ok_3d, layout)
         m = len(pairs.members)
         t["pair_index"][:m] = pairs.keypoint[:, 1] * W + pairs.keypoint[:, 0]
         t["pair_mask"][:m] = 1.0
