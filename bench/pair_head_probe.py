@@ -83,7 +83,7 @@ def frame_pairs(frames: list[Frame], layout: Layout) -> PairSet:
         cols["frame"].append(np.full(len(a), n))
         cols["kp"].append(pairs.keypoint[:, 1] * W + pairs.keypoint[:, 0])
         flat = keypoint[:, 1] * W + keypoint[:, 0]
-        cols["members"].append(np.stack([flat[a], flat[b]], axis=1).reshape(-1, 2))
+        cols["members"].append(np.stack([flat[a], flat[b]], axis=1))
         cols["k"].append(pairs.distance)
         cols["sep"].append(np.linalg.norm(center_2d[a] - center_2d[b], axis=1) * d)
         cols["cls"].append(f.objects.cls[a])
@@ -91,8 +91,8 @@ def frame_pairs(frames: list[Frame], layout: Layout) -> PairSet:
     return PairSet(
         frame=cat["frame"].astype(np.int64),
         keypoint=cat["kp"].astype(np.int64),
-        members=cat["members"].astype(np.int64).reshape(-1, 2),
-        distance=cat["k"].reshape(-1, 3),
+        members=cat["members"].astype(np.int64),
+        distance=cat["k"],
         separation=cat["sep"],
         cls=cat["cls"].astype(np.int64),
     )
@@ -116,8 +116,9 @@ def extract_features(
 
 
 class MapReadout(nn.Module):
-    """A pair head on the map, read at the pair keypoint as the decoder does. ``maps``
-    gives raw (k^v, log sigma^k) maps: the network's two branch heads, or one trunk."""
+    """A pair head on the map, read at the pair keypoint as the decoder does: two branch
+    heads (``distance`` and ``sigma``, the network's layout), or one trunk whose maps are
+    k^v then log sigma^k (``sigma`` None)."""
 
     def __init__(self, distance: nn.Module, sigma: nn.Module | None = None):
         super().__init__()
@@ -214,13 +215,12 @@ def train_head(
     opt = torch.optim.Adam(params, lr=lr)
     with_pairs = np.unique(pairs.frame)
     rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
     losses: list[float] = []
     model.train()
     bar = tqdm(total=iterations, desc="train pair head", disable=not progress)
     while len(losses) < iterations:
         order = rng.permutation(with_pairs)
-        for s in range(0, len(order) - BATCH + 1 if len(order) >= BATCH else 1, BATCH):
+        for s in range(0, max(len(order) - BATCH, 0) + 1, BATCH):
             if len(losses) >= iterations:
                 break
             frames = np.sort(order[s : s + BATCH])
@@ -240,15 +240,10 @@ def train_head(
     return losses
 
 
-def predict(
-    model: nn.Module, net: MonoPairNet, features: np.ndarray, pairs: PairSet, P: NDArray
-) -> tuple[NDArray, NDArray, NDArray]:
-    """(k^v, sigma^k, the members' own k^v) for every pair row, in row order."""
-    layout = net.layout
-    W, d = layout.output_width, float(layout.down_ratio)
+def predict(model: nn.Module, features: np.ndarray, pairs: PairSet) -> tuple[NDArray, NDArray]:
+    """(k^v, sigma^k) of a pair head for every pair row, in row order."""
     k_all = np.zeros((len(pairs.frame), 3))
     sigma_all = np.zeros((len(pairs.frame), 3))
-    own_all = np.zeros((len(pairs.frame), 3))
     model.eval()
     with torch.no_grad():
         for f in np.unique(pairs.frame):
@@ -258,6 +253,18 @@ def predict(
             k_raw, log_sigma = model(feature, index, torch.from_numpy(pairs.members[rows])[None])
             k_all[rows] = k_raw[0].numpy()
             sigma_all[rows] = torch.exp(log_sigma)[0].numpy()
+    return k_all, sigma_all
+
+
+def members_distance(net: MonoPairNet, features: np.ndarray, pairs: PairSet, P: NDArray) -> NDArray:
+    """k^v of the two members' own centres (the network's depth and 3D offset decoded at
+    their keypoints, eq. 2) for every pair row: the bar a pair head must beat."""
+    W, d = net.layout.output_width, float(net.layout.down_ratio)
+    own = np.zeros((len(pairs.frame), 3))
+    with torch.no_grad():
+        for f in np.unique(pairs.frame):
+            rows = pairs.of(int(f))
+            feature = torch.from_numpy(features[f : f + 1].astype(np.float32))
             ends = torch.from_numpy(pairs.members[rows].T.reshape(-1))[None]  # all a, then b
             depth = torch.exp(-gather(net.heads["depth"](feature), ends))[0, :, 0].numpy()
             offset = gather(net.heads["offset_3d"](feature), ends)[0].numpy()
@@ -265,9 +272,8 @@ def predict(
             u = (cells % W + offset[:, 0]) * d
             v = (cells // W + offset[:, 1]) * d
             centre = geometry.backproject(P[f], u, v, depth)
-            m = len(rows)
-            own_all[rows] = geometry.pair_distance(centre[:m], centre[m:])
-    return k_all, sigma_all, own_all
+            own[rows] = geometry.pair_distance(centre[: len(rows)], centre[len(rows) :])
+    return own
 
 
 def pair_loss(k: NDArray, sigma: NDArray, truth: NDArray) -> float:
@@ -352,11 +358,14 @@ def main(argv: list[str] | None = None) -> int:
     for p in net.parameters():
         p.requires_grad_(False)
     common = (net, args.checkpoint, args.data)
-    val = cached_features(*common, args.val_split, args.val_frames, args.cache, progress)
+    features, pairs, P = cached_features(
+        *common, args.val_split, args.val_frames, args.cache, progress
+    )
+    own = members_distance(net, features, pairs, P)  # the same bar for every candidate
     train = None
     report: dict = {
         "checkpoint": str(args.checkpoint), "data": str(args.data),
-        "val_frames": len(val[2]), "iterations": args.iterations, "lr": args.lr,
+        "val_frames": len(P), "iterations": args.iterations, "lr": args.lr,
         "seed": args.seed, "dilations": args.dilations, "candidates": {},
     }  # fmt: skip
     for name in args.candidates:
@@ -376,10 +385,13 @@ def main(argv: list[str] | None = None) -> int:
                                 progress)  # fmt: skip
             row["train_s"] = round(time.perf_counter() - tic, 1)
             row["train_loss_last_100"] = round(float(np.mean(losses[-100:])), 4)
-        k, sigma, own = predict(model, net, *val)
-        row["val_loss"] = round(pair_loss(k, sigma, val[1].distance), 4)
-        row["car"] = error_table(k, sigma, own, val[1])
+        k, sigma = predict(model, features, pairs)
+        row["val_loss"] = round(pair_loss(k, sigma, pairs.distance), 4)
+        row["car"] = error_table(k, sigma, own, pairs)
         report["candidates"][name] = row
+        if "z" not in row["car"]:
+            print(f"{name}: no Car pairs among the {len(P)} {args.val_split} frames")
+            continue
         z = row["car"]["z"]
         print(f"{name}: car pairs {row['car']['pairs']}, median |k^v_z error| head "
               f"{z['head_median_abs']} m, centres {z['centres_median_abs']} m, "
