@@ -29,7 +29,7 @@ import argparse
 import hashlib
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from torch import nn
 from tqdm import tqdm
 
+from kitti.dataset import KittiDataset
 from models import geometry
 from models.dataset import Frame, load_frames
 from models.layout import Layout
@@ -322,16 +323,22 @@ def cached_features(
     cache: Path, progress: bool,
 ) -> tuple[np.ndarray, PairSet, NDArray]:  # fmt: skip
     """Frames' features, pairs and projection matrices, from ``cache`` when it holds this
-    checkpoint's features of the same frames."""
+    checkpoint's features of the same frames (then no image is read)."""
+    ids = KittiDataset(data).frames(split)
+    count = len(ids[:limit] if limit else ids)
+    key = {"checkpoint": _sha(checkpoint), "data": str(data), "split": split, "frames": count}
+    name = f"{split}_{count}"
+    meta, path = cache / f"{name}.json", cache / f"{name}_features.npy"
+    table = cache / f"{name}_pairs.npz"
+    if all(p.exists() for p in (meta, path, table)) and json.loads(meta.read_text()) == key:
+        with np.load(table) as saved:
+            pairs = PairSet(**{f.name: saved[f.name] for f in fields(PairSet)})
+            return np.load(path, mmap_mode="r"), pairs, saved["P"]
     frames = load_frames(data, split, net.layout, limit, progress)
     pairs, P = frame_pairs(frames, net.layout), np.stack([f.P for f in frames])
-    key = {"checkpoint": _sha(checkpoint), "data": str(data), "split": split, "frames": len(frames)}
-    name = f"{split}_{len(frames)}"
-    meta, path = cache / f"{name}.json", cache / f"{name}_features.npy"
-    if path.exists() and meta.exists() and json.loads(meta.read_text()) == key:
-        return np.load(path, mmap_mode="r"), pairs, P
     cache.mkdir(parents=True, exist_ok=True)
     features = extract_features(net, frames, path, progress)
+    np.savez(table, P=P, **{f.name: getattr(pairs, f.name) for f in fields(PairSet)})
     meta.write_text(json.dumps(key))
     return features, pairs, P
 

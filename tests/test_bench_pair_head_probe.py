@@ -164,7 +164,7 @@ def test_candidates_are_what_they_say():
 
 
 def test_the_command_reports_every_candidate_and_reuses_its_cache(
-    rendered, tiny_checkpoint, tmp_path
+    rendered, tiny_checkpoint, tmp_path, monkeypatch
 ):
     cache, out = tmp_path / "cache", tmp_path / "probe.json"
     args = ["--checkpoint", str(tiny_checkpoint), "--data", str(rendered), "--iterations", "3",
@@ -178,7 +178,11 @@ def test_the_command_reports_every_candidate_and_reuses_its_cache(
         assert np.isfinite(row["val_loss"])
         assert row["car"]["pairs"] >= 0
     features = cache / "val_4_features.npy"
-    stamp = features.stat().st_mtime_ns
+    stamp, first = features.stat().st_mtime_ns, report["candidates"]["served"]
+    monkeypatch.setattr(
+        "bench.pair_head_probe.load_frames", lambda *a, **k: pytest.fail("images read again")
+    )
     assert main([*args, "--candidates", "served"]) == 0
     assert features.stat().st_mtime_ns == stamp  # same checkpoint and frames: not recomputed
-    assert set(json.loads(out.read_text())["candidates"]) == {"served"}
+    again = json.loads(out.read_text())["candidates"]
+    assert set(again) == {"served"} and again["served"]["car"] == first["car"]
