@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     ds = KittiDataset(Path(args.data))
-    frames = ds.frames(args.split)[: args.limit] if args.limit else ds.frames(args.split)
+    frames = ds.frames(args.split, args.limit)
     kind = ScalarPairSigmaDetector if args.scalar_pair_sigma else Detector
     runtime = RuntimeOptions(exact_int8=EXACT_INT8_CHOICES[args.exact_int8])
     detector = kind(args.model or DEFAULT_MODEL, runtime)

@@ -324,8 +324,7 @@ def cached_features(
 ) -> tuple[np.ndarray, PairSet, NDArray]:  # fmt: skip
     """Frames' features, pairs and projection matrices, from ``cache`` when it holds this
     checkpoint's features of the same frames (then no image is read)."""
-    ids = KittiDataset(data).frames(split)
-    count = len(ids[:limit] if limit else ids)
+    count = len(KittiDataset(data).frames(split, limit))  # the frames load_frames reads
     key = {"checkpoint": _sha(checkpoint), "data": str(data), "split": split, "frames": count}
     name = f"{split}_{count}"
     meta, path = cache / f"{name}.json", cache / f"{name}_features.npy"

@@ -30,16 +30,19 @@ class KittiDataset:
                 return path
         return self.training / "image_2" / f"{frame}.png"
 
-    def frames(self, split: str | Path | None = None) -> list[str]:
-        """Frame ids of a split: a name under ImageSets (``train``), a file, or all labels."""
+    def frames(self, split: str | Path | None = None, limit: int | None = None) -> list[str]:
+        """Frame ids of a split: a name under ImageSets (``train``), a file, or all labels;
+        with ``limit``, its first ``limit`` frames."""
         if split is None:
-            return sorted(p.stem for p in (self.training / "label_2").glob("*.txt"))
-        path = Path(split)
-        if not path.exists():
-            path = self.root / "ImageSets" / f"{split}.txt"
-        if not path.exists():
-            raise FileNotFoundError(f"split {split!r}: no such file (looked for {path})")
-        return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+            ids = sorted(p.stem for p in (self.training / "label_2").glob("*.txt"))
+        else:
+            path = Path(split)
+            if not path.exists():
+                path = self.root / "ImageSets" / f"{split}.txt"
+            if not path.exists():
+                raise FileNotFoundError(f"split {split!r}: no such file (looked for {path})")
+            ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+        return ids[:limit] if limit else ids
 
     def label(self, frame: str) -> list[KittiObject]:
         return read_label(self.label_path(frame))

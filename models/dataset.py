@@ -105,7 +105,7 @@ def load_frames(
     """Read, letterbox and cache a split's frames (images must exist under image_2);
     ``with_3d=False`` trains only the 2D branches on them."""
     ds = KittiDataset(Path(root))
-    frames = ds.frames(split)[:limit] if limit else ds.frames(split)
+    frames = ds.frames(split, limit)
     size = (layout.input_width, layout.input_height)
 
     def load(frame: str) -> Frame:

@@ -107,3 +107,14 @@ def test_real_kitti_files_round_trip(kitti_root):
         assert text == path.read_text(), frame
     for frame in frames[::50]:
         assert ds.calib(frame).camera.fx > 0
+
+
+def test_frames_of_a_split_in_file_order_and_their_first_n(tmp_path):
+    (tmp_path / "ImageSets").mkdir()
+    (tmp_path / "ImageSets" / "val.txt").write_text("000007\n000002\n\n000005\n")
+    ds = KittiDataset(tmp_path)
+    assert ds.frames("val") == ["000007", "000002", "000005"]
+    assert ds.frames("val", 2) == ["000007", "000002"]
+    assert ds.frames("val", None) == ds.frames("val", 0) == ds.frames("val")  # no limit: all
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        ds.frames("test")
