@@ -23,7 +23,7 @@ from tqdm import tqdm
 from .dataset import Augment, Frame, load_frames, load_real_frames, make_sample
 from .layout import Layout, branches_with_pair_sigma, check_compatible
 from .losses import VARIANTS, LossWeights, monopair_loss
-from .network import MonoPairNet, NetworkConfig, normalize
+from .network import EFFNET_LITE, MonoPairNet, NetworkConfig, normalize
 
 
 @dataclass
@@ -110,7 +110,7 @@ class SampleDataset(Dataset):
 def param_groups(net: MonoPairNet, cfg: TrainConfig) -> list[dict]:
     """Trainable parameters: pretrained encoder layers at ``backbone_lr_scale`` x lr, the rest
     (FPN, heads, any backbone trained from scratch) at lr. Frozen layers are left out."""
-    pretrained = cfg.network.backbone == "effnet_lite0"
+    pretrained = cfg.network.backbone in EFFNET_LITE
     encoder, rest = [], []
     for name, p in net.named_parameters():
         if not p.requires_grad:
