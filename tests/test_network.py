@@ -201,3 +201,23 @@ def test_adabn_recomputes_statistics_on_the_frames():
     adapt_batchnorm(net, frames, batch_size=3)  # equal batches: the mean over all frames again
     torch.testing.assert_close(bn.running_mean, first, atol=1e-4, rtol=1e-3)
     assert not net.training
+
+
+def test_every_committed_training_config_builds_its_network():
+    """Each configs/*.json loads as a TrainConfig (no unknown key), names a known loss variant,
+    and its network builds with the frozen blocks inside its backbone: a typo in a config
+    surfaces here, not an hour into a training run."""
+    from pathlib import Path
+
+    from models.losses import VARIANTS
+    from models.network import EFFNET_LITE
+    from models.train import TrainConfig
+
+    configs = sorted(Path("configs").glob("*.json"))
+    assert len(configs) > 10
+    for path in configs:
+        cfg = TrainConfig.from_file(path)
+        assert cfg.variant in VARIANTS, path
+        net = MonoPairNet(cfg.layout(), cfg.network, pretrained=False)
+        if cfg.network.backbone in EFFNET_LITE:
+            assert 0 <= cfg.network.frozen_blocks < len(net.backbone.blocks), path
