@@ -226,6 +226,10 @@ class EffNetLiteBackbone(nn.Module):
         for module in self.frozen_modules():
             module.requires_grad_(False)
 
+    def blocks_through_stride(self, stride: int) -> int:
+        """How many blocks (from the first) output at ``stride`` (4, 8, 16 or 32) or finer."""
+        return self.taps[(4, 8, 16, 32).index(stride)] + 1
+
     def frozen_modules(self) -> list[nn.Module]:
         if self.frozen_blocks <= 0:
             return []

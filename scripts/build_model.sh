@@ -49,15 +49,28 @@ EOF_CHECK
 # (stage 5: the solve best there by +5.7 lost 5.9 on the held-out half).
 .venv/bin/monopair calibrate "$fp32" --data "$data" --train-split configs/splits/val_calib.txt \
     --val-split configs/splits/val_eval.txt --train-frames 1884 --json docs/calibration.json
-# int8 everywhere but the stem and blocks 0-4 (strides 2-8): blocks 0-2 (the frozen ImageNet
-# layers) cost most of int8's depth error (docs/performance.md, "The current model's int8");
-# with only those fp32, stage 7 lost 1.04 3D@0.5 (refinement off), with 0-4 fp32 none.
+# int8 everywhere but the stem and the blocks of strides 2-8 (Lite0's 0-4, Lite1's and
+# Lite2's 0-6): blocks 0-2 (the frozen ImageNet layers) cost most of int8's depth error
+# (docs/performance.md, "The current model's int8"); with only those fp32, stage 7 lost 1.04
+# 3D@0.5 (refinement off), with 0-4 fp32 none.
 # The heads' 3x3 conv (35% of inference on a CPU without VNNI) is factored: the six
 # branches the boxes and depth come from stay exact, the other five go through 64 whitened
 # principal components (docs/performance.md, "Factored heads"; 0.78x of its multiply-adds,
 # no AP lost on one CPU)
+fp32_blocks=$($py - "$ckpt" <<'EOF_BLOCKS'
+import sys
+
+import torch
+
+from models.network import EffNetLiteBackbone, NetworkConfig
+
+state = torch.load(sys.argv[1], map_location="cpu", weights_only=False)
+backbone = EffNetLiteBackbone(NetworkConfig.from_dict(state["network"]), pretrained=False)
+print("blocks\\.(" + "|".join(str(k) for k in range(backbone.blocks_through_stride(8))) + ")/")
+EOF_BLOCKS
+)
 $py -m bench.quantize --model "$fp32" --data "$data" --frames "$int8_frames" --out-int8 "$int8" \
-    --keep-fp32 '/stem/' --keep-fp32 'blocks\.[0-4]/' --head-rank 64 \
+    --keep-fp32 '/stem/' --keep-fp32 "$fp32_blocks" --head-rank 64 \
     --head-exact heatmap --head-exact box_size --head-exact offset_2d \
     --head-exact depth --head-exact offset_3d --head-exact dimensions
 # The served file's refinement default from its own outputs on the held-out half (the rest of

@@ -137,6 +137,9 @@ def test_effnet_weights_are_imagenet_and_the_frozen_part_stays(backbone, tap_cha
         net.blocks[last]._project_conv.weight, state[f"_blocks.{last}._project_conv.weight"]
     )
     assert tuple(net.blocks[k]._block_args.output_filters for k in net.taps) == tap_channels
+    through_8 = net.blocks_through_stride(8)  # build_model.sh keeps these fp32 in int8
+    assert net.blocks[through_8 - 1]._block_args.output_filters == tap_channels[1]
+    assert net.blocks[through_8]._block_args.stride == [2]
     net.train()
     frozen_bn = net.blocks[4]._bn1
     before = frozen_bn.running_mean.clone()
