@@ -129,6 +129,7 @@ def test_a_head_trained_on_features_that_carry_k_learns_it():
 
 
 def test_candidates_are_what_they_say():
+    torch.manual_seed(0)  # its random weights and features, whatever ran before it
     net = MonoPairNet(LAYOUT, TINY, pretrained=False)
     served = candidate("served", net, (1,))
     assert served.distance is net.heads["pair_distance"]  # the checkpoint's own, not a copy
