@@ -391,7 +391,10 @@ class MonoPairNet(nn.Module):
         self.heads = nn.ModuleDict(heads)
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        feature = self.backbone(image)
+        return self.read_heads(self.backbone(image))
+
+    def read_heads(self, feature: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The raw maps of every head from the backbone's stride-4 ``feature``."""
         return {name: head(feature) for name, head in self.heads.items()}
 
 

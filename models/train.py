@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from .dataset import Augment, Frame, load_frames, load_real_frames, make_sample
+from .domain import DomainDiscriminator, batchnorm_frozen, domain_loss, ramp, real_batch
 from .layout import Layout, branches_with_pair_sigma, check_compatible
 from .losses import VARIANTS, LossWeights, monopair_loss
 from .network import EFFNET_LITE, MonoPairNet, NetworkConfig, normalize
@@ -63,6 +64,11 @@ class TrainConfig:
     # wall-clock budget: after BUDGET_PROBE_ITERS iterations the run is cut to the iterations
     # that fit (None: all ``epochs``); the warm-up and LR drops follow the cut schedule
     max_minutes: float | None = None
+    # domain-adversarial training against ``real_frames`` (models.domain): the weight of the
+    # discriminator's loss (0: off), real frames per batch, and the discriminator's LR factor
+    domain_adversarial: float = 0.0
+    domain_frames: int = 8
+    domain_lr_scale: float = 20.0
 
     @classmethod
     def from_file(cls, path: str | Path) -> TrainConfig:
@@ -146,6 +152,7 @@ def save_checkpoint(
     epoch: int,
     cfg: TrainConfig,
     data: dict,
+    discriminator: torch.nn.Module | None = None,
 ) -> None:
     layout = net.layout
     state = {
@@ -158,6 +165,8 @@ def save_checkpoint(
         "train_config": cfg.to_dict(),
         "data": data,
     }
+    if discriminator is not None:  # training only (``--resume``); exports never read it
+        state["discriminator"] = discriminator.state_dict()
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     tmp.replace(path)
@@ -169,6 +178,7 @@ def save_weights_only(checkpoint: str | Path, out: str | Path) -> None:
     ``load_network`` and ``init_from``, not by ``--resume``."""
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     state.pop("optimizer", None)
+    state.pop("discriminator", None)
     torch.save(state, out)
 
 
@@ -215,6 +225,8 @@ def train(
     """Train; returns the path of the last checkpoint."""
     if cfg.variant not in VARIANTS:
         raise ValueError(f"unknown variant {cfg.variant!r}; choose from {VARIANTS}")
+    if cfg.domain_adversarial and not cfg.real_frames:
+        raise ValueError("domain_adversarial needs real_frames: the unlabelled real images")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -264,13 +276,20 @@ def train(
         generator=torch.Generator().manual_seed(cfg.seed),
     )
     net = MonoPairNet(layout, cfg.network).to(device)
-    opt = torch.optim.Adam(param_groups(net, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    groups = param_groups(net, cfg)
+    discriminator = None
+    if cfg.domain_adversarial:
+        discriminator = DomainDiscriminator(cfg.network.feature_channels).to(device)
+        groups.append({"params": list(discriminator.parameters()), "lr_scale": cfg.domain_lr_scale})
+    opt = torch.optim.Adam(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch = 0
     ckpt_path = out / "last.pt"
     if resume and ckpt_path.exists():
         state = torch.load(ckpt_path, map_location=device, weights_only=False)
         check_compatible(layout, Layout.from_json(state["layout"]))
         net.load_state_dict(state["model"])
+        if discriminator is not None:
+            discriminator.load_state_dict(state["discriminator"])
         opt.load_state_dict(state["optimizer"])
         start_epoch = state["epoch"] + 1
     elif cfg.init_from:
@@ -299,8 +318,24 @@ def train(
                     group["lr"] = cfg.lr * group["lr_scale"] * lr_factor(it, total, cfg)
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-                    raw = net(normalize(batch["image"], layout))
+                    feature = net.backbone(normalize(batch["image"], layout))
+                    raw = net.read_heads(feature)
                 terms = monopair_loss(raw, batch, cfg.variant, cfg.loss_weights)
+                if discriminator is not None:
+                    assert real is not None
+                    rng = np.random.default_rng((cfg.seed, it))
+                    images = real_batch(real, cfg.domain_frames, rng, cfg.augment).to(device)
+                    with (
+                        batchnorm_frozen(net),
+                        torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16),
+                    ):
+                        real_feature = net.backbone(normalize(images, layout))
+                    loss, accuracy = domain_loss(
+                        discriminator, feature, real_feature, ramp(it / max(total, 1))
+                    )
+                    terms["domain"] = loss
+                    terms["domain_accuracy"] = accuracy
+                    terms["total"] = terms["total"] + cfg.domain_adversarial * loss
                 opt.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), 35.0)
@@ -335,7 +370,7 @@ def train(
                     }
                     total = start_it + fitted
             log_file.flush()
-            save_checkpoint(ckpt_path, net, opt, epoch, cfg, data_info)
+            save_checkpoint(ckpt_path, net, opt, epoch, cfg, data_info, discriminator)
             if epoch * len(loader) + len(loader) >= total:
                 break
     return ckpt_path
