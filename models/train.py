@@ -352,7 +352,7 @@ def train(
                 writer.writerow(row)
                 bar.set_postfix(
                     {
-                        k: f"{float(v):.3f}"
+                        k: f"{float(v.detach()):.3f}"
                         for k, v in terms.items()
                         if k in ("total", "heatmap", "depth", "pair")
                     }
