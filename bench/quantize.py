@@ -42,6 +42,7 @@ from onnx import helper, numpy_helper
 from models.layout import Layout
 from models.preprocess import letterbox_affine, to_network_input
 from models.runtime import OnnxModel
+from models.tone import ToneMatch
 
 TOP_LEVEL = re.compile(r"/[^/]+")  # node names of DeployModel's own ops (/Add_3, /Slice)
 FUSED = "/heads_fused"  # fuse_heads' node and tensor prefix
@@ -465,16 +466,17 @@ def final_head_convs(model: onnx.ModelProto) -> list[str]:
 
 
 def calibration_batches(
-    image_paths: Sequence[Path], input_size: tuple[int, int]
+    image_paths: Sequence[Path], input_size: tuple[int, int], tone: ToneMatch | None = None
 ) -> Iterator[NDArray[np.uint8]]:
-    """Letterboxed (1, 3, H, W) uint8 RGB batches, exactly as the runtime feeds the model."""
+    """Letterboxed (1, 3, H, W) uint8 RGB batches, exactly as the runtime feeds the model
+    (tone-matched by the model's ``tone``)."""
     for path in image_paths:
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise ValueError(f"cannot read calibration image {path}")
         rgb = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
         affine = letterbox_affine((rgb.shape[1], rgb.shape[0]), input_size)
-        yield to_network_input(rgb, affine, input_size)
+        yield to_network_input(rgb, affine, input_size, tone)
 
 
 def quantize_int8(
@@ -517,11 +519,12 @@ def quantize_int8(
     model = OnnxModel(fp32_path)  # refuses a non-MonoPair file before any work
     layout, input_name = model.layout, model.input_name
     size = (layout.input_width, layout.input_height)
+    tone = model.info.tone_match
     source = onnx.load(str(fp32_path))
 
     class Reader(CalibrationDataReader):
         def __init__(self) -> None:
-            self.batches = calibration_batches(image_paths, size)
+            self.batches = calibration_batches(image_paths, size, tone)
 
         def get_next(self) -> dict[str, NDArray] | None:
             batch = next(self.batches, None)
@@ -541,7 +544,8 @@ def quantize_int8(
         if fuse:
             fused = fuse_heads(source, pointwise_as_matmul=True)
             if head_rank is not None:
-                statistics = fused_conv_statistics(fused, calibration_batches(image_paths, size))
+                batches = calibration_batches(image_paths, size, tone)
+                statistics = fused_conv_statistics(fused, batches)
                 by_branch = head_channels(fused, layout)
                 unknown = sorted(set(head_exact) - set(by_branch))
                 if unknown:
@@ -747,7 +751,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     check: list[NDArray[np.uint8]] = []
     if args.data:
         size = (reference.layout.input_width, reference.layout.input_height)
-        check = list(calibration_batches(split_images(Path(args.data), "val", 4), size))
+        frames = split_images(Path(args.data), "val", 4)
+        check = list(calibration_batches(frames, size, reference.info.tone_match))
     else:
         rng = np.random.default_rng(0)
         shape = (1, 3, reference.layout.input_height, reference.layout.input_width)

@@ -25,6 +25,7 @@ from . import geometry
 from .layout import Layout
 from .preprocess import letterbox_affine, warp_image
 from .targets import encode, flip_horizontal
+from .tone import ToneMatch, channel_cdfs, match_tone
 from .types import Objects3D
 
 
@@ -71,6 +72,9 @@ class Augment:
     # fraction of the shorter side, drawn uniformly from this range
     fourier_style: float = 0.0
     fourier_band: tuple[float, float] = (0.005, 0.02)  # b = 1-3 at 192 rows (docs/data.md)
+    # probability of giving the image a random real frame's colour histogram (``real_tone``;
+    # needs TrainConfig.real_frames): real photographs' grey-level spread, 2.5x the renders'
+    real_tone: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("scale_range", "fourier_band"):  # JSON configs give lists
@@ -229,6 +233,17 @@ def fourier_style(
     return np.clip(np.rint(image + styled.transpose(0, 2, 1)), 0, 255).astype(np.uint8)
 
 
+def real_tone(
+    image: NDArray[np.uint8], real: NDArray[np.uint8], rng: np.random.Generator
+) -> NDArray[np.uint8]:
+    """The image's per-channel histogram matched to a random real frame's, blended with the
+    image at a strength drawn from 0.5-1 (``models.tone``): a clipped sky's and deep shadows'
+    tones on the rendering's geometry."""
+    target = channel_cdfs(real[int(rng.integers(len(real)))])
+    H, W = image.shape[:2]
+    return match_tone(image, (0, 0, W, H), ToneMatch(target, rng.uniform(0.5, 1.0)))
+
+
 def make_sample(
     frame: Frame,
     layout: Layout,
@@ -247,6 +262,8 @@ def make_sample(
                 image = real_blend(image, objects.bbox, real, rng)
             if rng.random() < augment.fourier_style:
                 image = fourier_style(image, real, rng, augment.fourier_band)
+            if rng.random() < augment.real_tone:
+                image = real_tone(image, real, rng)
         if rng.random() < augment.photometric:
             image = photometric_jitter(image, rng)
         if rng.random() < augment.flip:

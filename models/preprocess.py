@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import geometry
+from .tone import ToneMatch, match_tone
 
 
 def letterbox_affine(
@@ -45,7 +46,27 @@ def warp_image(
     return np.asarray(warped, dtype=np.uint8)
 
 
-def to_network_input(image_rgb: NDArray[np.uint8], affine, dst_size) -> NDArray[np.uint8]:
-    """(1, 3, H, W) uint8 RGB batch for the exported model (which normalises in-graph)."""
+def image_region(
+    affine: NDArray[np.float64], src_size: tuple[int, int], dst_size: tuple[int, int]
+) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the canvas pixels a letterbox ``affine`` fills from a ``src_size``
+    (w, h) image, its padding left out."""
+    (x0, x1), (y0, y1) = affine[:2] @ np.array([[0.0, src_size[0]], [0.0, src_size[1]], [1.0, 1.0]])
+    inside = lambda low, high, n: (  # noqa: E731
+        int(np.clip(np.ceil(low - 1e-6), 0, n)),
+        int(np.clip(np.floor(high + 1e-6), 0, n)),
+    )
+    (x0, x1), (y0, y1) = inside(x0, x1, dst_size[0]), inside(y0, y1, dst_size[1])
+    return x0, y0, x1, y1
+
+
+def to_network_input(
+    image_rgb: NDArray[np.uint8], affine, dst_size, tone: ToneMatch | None = None
+) -> NDArray[np.uint8]:
+    """(1, 3, H, W) uint8 RGB batch for the exported model (which normalises in-graph); with
+    ``tone``, the letterboxed image tone-matched first (``models.tone``)."""
     canvas = warp_image(image_rgb, affine, dst_size)
+    if tone is not None:
+        src_size = (image_rgb.shape[1], image_rgb.shape[0])
+        canvas = match_tone(canvas, image_region(affine, src_size, dst_size), tone)
     return np.ascontiguousarray(canvas.transpose(2, 0, 1)[None])

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from .cpu import int8_products_saturate
 from .decode import DEFAULT_SCORE_THRESHOLD, SigmaScale
 from .layout import Layout, LayoutMismatch, check_compatible
+from .tone import ToneMatch
 
 METADATA_PREFIX = "monopair."
 FP32_MODEL = Path(__file__).parent / "weights" / "monopair_lite.onnx"
@@ -72,6 +73,7 @@ class ModelInfo:
     refinement: dict = field(default_factory=dict)  # what ``monopair calibrate`` measured
     scoring: dict = field(default_factory=dict)  # the measured depth confidence of the score
     depth_adaptation: dict = field(default_factory=dict)  # what ``monopair adapt-depth`` measured
+    tone_match: ToneMatch | None = None  # what ``monopair adapt-tone`` measured (None: off)
 
     @property
     def variant(self) -> str:
@@ -251,6 +253,10 @@ class OnnxModel:
             sigma_scale, refinement, scoring, adaptation = calibration_from_metadata(meta)
         except (ValueError, KeyError, TypeError) as exc:
             raise ModelError(f"{path}: bad calibration metadata: {exc}") from exc
+        try:
+            tone = ToneMatch.from_json(meta["tone_match"]) if meta.get("tone_match") else None
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ModelError(f"{path}: bad tone_match metadata: {exc}") from exc
         if meta.get("layout_hash") != layout.hash:
             raise ModelError(
                 f"{path}: layout hash {meta.get('layout_hash')} does not match its layout ({layout.hash})"
@@ -266,7 +272,7 @@ class OnnxModel:
         self.layout = layout
         self.info = ModelInfo(
             str(path), layout, meta, _sha256(path), self.outputs, sigma_scale, refinement,
-            scoring, adaptation,
+            scoring, adaptation, tone,
         )  # fmt: skip
 
     def run(self, batch: NDArray[np.uint8]) -> dict[str, NDArray]:
@@ -311,6 +317,7 @@ def describe(info: ModelInfo) -> dict:
         "score_threshold": info.score_threshold,
         "depth_scale": info.depth_scale,
         "depth_adaptation": info.depth_adaptation,
+        "tone_match_strength": None if info.tone_match is None else info.tone_match.strength,
         "version": info.metadata.get("version", ""),
         "network": json.loads(info.metadata.get("network", "{}") or "{}"),
         "training_data": json.loads(info.metadata.get("training_data", "{}") or "{}"),

@@ -227,6 +227,32 @@ def _adapt_depth(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_lazy("monopair.depth_scale:main"))
 
 
+def _adapt_tone(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "adapt-tone",
+        help="match every input's colour histogram to the training renders' (strength chosen "
+        "on labelled renders) and write it into the model's metadata",
+    )
+    p.add_argument("model", help="ONNX model (rewritten unless --out)")
+    p.add_argument("--data", required=True, help="KITTI-layout root of the renderings")
+    p.add_argument("--target-split", default="train", help="renders the target is taken from")
+    p.add_argument("--target-every", type=int, default=12, help="every n-th of those frames")
+    p.add_argument(
+        "--choose-split", default="configs/splits/val_calib.txt",
+        help="labelled renders the strength is chosen on",
+    )  # fmt: skip
+    p.add_argument("--limit", type=int, default=800, help="frames of --choose-split")
+    p.add_argument(
+        "--strengths", type=_float_list, default=(0.0, 0.25, 0.5, 0.75, 1.0),
+        help="blend strengths to measure (0: off)",
+    )  # fmt: skip
+    p.add_argument("--real-frames", default=None, help="unlabelled real frames: reported only")
+    p.add_argument("--real-calib", default=None, help="their calib (default: FOLDER/calib.txt)")
+    p.add_argument("--out", default=None, help="write the adapted model here instead")
+    p.add_argument("--json", default=None, help="also write the report here")
+    p.set_defaults(handler=_lazy("monopair.tone_match:main"))
+
+
 def _calibrate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "calibrate",
@@ -340,6 +366,16 @@ def _shard(text: str) -> tuple[int, int]:
     return i, n
 
 
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers like 0,0.5,1, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected numbers like 0,0.5,1, got {text!r}")
+    return values
+
+
 def _int_list(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(x) for x in text.split(",") if x.strip())
@@ -360,6 +396,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _adapt_bn,
     _pseudo_label,
     _adapt_depth,
+    _adapt_tone,
     _calibrate,
     _eval,
     _detect,

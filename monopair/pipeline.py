@@ -121,7 +121,7 @@ class Detector:
         height, width = image_rgb.shape[:2]
         size = (self.layout.input_width, self.layout.input_height)
         affine = letterbox_affine((width, height), size)
-        batch = to_network_input(image_rgb, affine, size)
+        batch = to_network_input(image_rgb, affine, size, self.model.info.tone_match)
         tic = _lap(timings, "preprocess", tic)
         outputs = self.model.run(batch)
         _lap(timings, "inference", tic)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from models import geometry
-from models.dataset import Augment, Frame, fourier_style, make_sample
+from models.dataset import Augment, Frame, fourier_style, make_sample, real_tone
 from models.layout import Layout
 from models.types import Objects3D
 
@@ -49,10 +49,20 @@ def test_fourier_style_with_the_image_itself_is_the_identity():
     assert np.abs(styled.astype(int) - image).max() <= 1
 
 
+def test_real_tone_gives_the_rendering_a_real_frames_spread_and_keeps_its_order():
+    rng = np.random.default_rng(6)
+    image = _image(rng)
+    real = np.clip(rng.normal(100.0, 70.0, (1, H, W, 3)), 0, 255).astype(np.uint8)
+    toned = real_tone(image, real, np.random.default_rng(7)).astype(float)
+    assert 2.0 * image.std() < toned.std() <= real.std() + 1.0  # towards the real spread
+    # a monotone map of each channel: the bright block stays the brightest part
+    assert toned[60:120, 200:330].mean() > toned[130:, :].mean() + 20.0
+
+
 @pytest.mark.parametrize(
     "only",
-    [{"fourier_style": 1.0}, {"photometric": 1.0}, {"real_blend": 1.0}],
-    ids=["fourier_style", "photometric", "real_blend"],
+    [{"fourier_style": 1.0}, {"photometric": 1.0}, {"real_blend": 1.0}, {"real_tone": 1.0}],
+    ids=["fourier_style", "photometric", "real_blend", "real_tone"],
 )
 def test_appearance_augmentation_changes_no_target(only):
     rng = np.random.default_rng(4)

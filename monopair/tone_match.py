@@ -1,0 +1,108 @@
+"""``monopair adapt-tone``: match every input's colour histogram to the training renders'.
+
+Measures the target (the per-channel grey-level CDF of the letterboxed training renders),
+then chooses the blend strength on labelled renders the way ``monopair calibrate`` chooses a
+score setting: the largest Car moderate+hard sum of BEV/3D @0.5/0.7 and 2D@0.7 (refinement
+off), ties to the weaker blend. Unlabelled real frames, when given, are only reported (their
+confident cars at each strength); they choose nothing. The result is written into the model's
+metadata (``monopair.tone_match``), which ``Detector.infer`` applies (``models.tone``).
+
+    monopair adapt-tone models/weights/monopair_lite_int8.onnx --data data/kitti_synth_v2 \
+        --choose-split configs/splits/val_calib.txt --real-frames ../shared/kitti_raw/...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from kitti.dataset import KittiDataset
+from kitti.io import read_calib
+from models.dataset import image_files
+from models.preprocess import image_region, letterbox_affine, warp_image
+from models.runtime import METADATA_PREFIX
+from models.tone import ToneMatch, channel_cdfs
+
+from .calibrate import SCORE_CELLS, Frames, evaluate_val, write_metadata
+from .images import decode_image
+from .pipeline import RENDERED_DEPTH_SCALE, Detector, PipelineOptions
+
+
+def target_cdf(paths: list[Path], input_size: tuple[int, int]) -> NDArray[np.float64]:
+    """The mean per-channel CDF of ``paths`` letterboxed to ``input_size`` (w, h), padding
+    left out: the pooled histogram, each frame weighted by its pixels."""
+    total = np.zeros((3, 256))
+    for path in tqdm(paths, desc="target", unit="frame"):
+        image = decode_image(path.read_bytes())
+        src = (image.shape[1], image.shape[0])
+        affine = letterbox_affine(src, input_size)
+        x0, y0, x1, y1 = image_region(affine, src, input_size)
+        region = warp_image(image, affine, input_size)[y0:y1, x0:x1]
+        total += channel_cdfs(np.ascontiguousarray(region)) * region.shape[0] * region.shape[1]
+    return total / total[:, -1:]
+
+
+def rendered_sum(detector: Detector, ds: KittiDataset, frames: list[str], desc: str) -> float:
+    """Car moderate+hard sum of ``SCORE_CELLS`` over ``frames``, refinement off."""
+    options = PipelineOptions(score_threshold=0.1, depth_scale=RENDERED_DEPTH_SCALE)
+    report = evaluate_val(Frames(detector, ds, frames, desc), options, refine=False)
+    return float(sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in SCORE_CELLS))
+
+
+def confident_cars(detector: Detector, folder: Path, calib: Path) -> float:
+    """Car detections per frame at the model's recommended threshold on unlabelled frames."""
+    camera = read_calib(calib).camera
+    car = detector.classes.index("Car")
+    counts = []
+    for path in image_files(folder):
+        result = detector.detect(decode_image(path.read_bytes()), camera)
+        counts.append(int((result.detections.cls == car).sum()))
+    return float(np.mean(counts))
+
+
+def main(args: argparse.Namespace) -> int:
+    """Handler of ``monopair adapt-tone``."""
+    strengths = sorted(set(args.strengths))
+    if not strengths or min(strengths) < 0 or max(strengths) > 1:
+        raise ValueError(f"--strengths must lie in [0, 1], got {args.strengths}")
+    model = Path(args.model)
+    detector = Detector(model)
+    layout = detector.layout
+    size = (layout.input_width, layout.input_height)
+    ds = KittiDataset(Path(args.data))
+    target_frames = ds.frames(args.target_split)[:: args.target_every]
+    target = target_cdf([ds.image_path(f) for f in target_frames], size)
+    frames = ds.frames(args.choose_split)[: args.limit]
+    sums, cars = {}, {}
+    for strength in strengths:
+        detector.model.info.tone_match = ToneMatch(target, strength)
+        sums[strength] = rendered_sum(detector, ds, frames, f"strength {strength:g}")
+        line = f"strength {strength:g}: Car M+H sum {sums[strength]:.2f} on {len(frames)} frames"
+        if args.real_frames:
+            calib = Path(args.real_calib or Path(args.real_frames) / "calib.txt")
+            cars[strength] = confident_cars(detector, Path(args.real_frames), calib)
+            line += f"; {cars[strength]:.2f} cars per unlabelled real frame (reported only)"
+        print(line, flush=True)
+    best = max(strengths, key=lambda s: (round(sums[s], 6), -s))  # ties: the weaker blend
+    record = {
+        "target_from": f"{Path(args.data).name} {args.target_split}, every "
+        f"{args.target_every}th frame ({len(target_frames)})",
+        "chosen_on": f"{Path(args.choose_split).name}, {len(frames)} frames",
+        "car_mh_sums": {f"{s:g}": round(v, 3) for s, v in sums.items()},
+    }
+    if cars:
+        record["real_cars_per_frame"] = {f"{s:g}": round(v, 3) for s, v in cars.items()}
+    entry = ToneMatch(target, best).to_json(**record)
+    out = Path(args.out) if args.out else model
+    write_metadata(model, out, {f"{METADATA_PREFIX}tone_match": entry})
+    print(f"wrote tone_match (strength {best:g}) into {out}")
+    if args.json:
+        summary = json.loads(entry)
+        del summary["target_cdf"]
+        Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
+    return 0
