@@ -57,6 +57,7 @@ from models.decode import PEAK_INDICES, PEAK_SCORES, decode
 from models.layout import Layout
 from models.preprocess import letterbox_affine, to_network_input
 from models.runtime import FP32_MODEL, OnnxModel, RuntimeOptions
+from models.tone import ToneMatch
 from models.types import Calibration, Detections, PairConstraints
 from monopair.images import decode_image
 from monopair.pipeline import DetectionResult, Detector, PipelineOptions, with_location_sigma
@@ -188,6 +189,9 @@ def decode_pil(data: bytes) -> NDArray[np.uint8]:
 
 
 # ----------------------------------------------------------------------------- preprocess
+
+PRE_OURS = "warpAffine uint8 (+ the model's tone matching), normalise in graph"
+PRE_UNTONED = "the same without tone matching"
 
 
 def naive_preprocess(image_rgb: NDArray[np.uint8], layout: Layout) -> NDArray[np.float32]:
@@ -547,21 +551,23 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     layout = detector.layout
     size = (layout.input_width, layout.input_height)
 
-    def ours_pre(k: int) -> NDArray[np.uint8]:
-        image = images[k % len(images)]
-        return to_network_input(image, letterbox_affine(image.shape[1::-1], size), size)
+    tone = detector.model.info.tone_match  # the model's own preprocessing, when it has one
 
-    stages["preprocess"] = time_round_robin(
-        {
-            "warpAffine uint8, normalise in graph": ours_pre,
-            "resize + pad + numpy float normalise": lambda k: naive_preprocess(
-                images[k % len(images)], layout
-            ),
-        },
-        repeats,
-    )
+    def ours_pre(k: int, tone: ToneMatch | None = tone) -> NDArray[np.uint8]:
+        image = images[k % len(images)]
+        return to_network_input(image, letterbox_affine(image.shape[1::-1], size), size, tone)
+
+    pre_variants: dict[str, Callable[[int], object]] = {
+        PRE_OURS: ours_pre,
+        "resize + pad + numpy float normalise": lambda k: naive_preprocess(
+            images[k % len(images)], layout
+        ),
+    }
+    if tone is not None:
+        pre_variants[PRE_UNTONED] = lambda k: ours_pre(k, None)
+    stages["preprocess"] = time_round_robin(pre_variants, repeats)
     affines = [letterbox_affine(im.shape[1::-1], size) for im in images]
-    batches = [to_network_input(im, a, size) for im, a in zip(images, affines, strict=True)]
+    batches = [to_network_input(im, a, size, tone) for im, a in zip(images, affines, strict=True)]
 
     # --- inference
     import onnxruntime as ort
@@ -786,8 +792,8 @@ TABLE: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
     (
         "preprocess",
         "preprocess",
-        "warpAffine uint8, normalise in graph",
-        ("resize + pad + numpy float normalise",),
+        PRE_OURS,
+        ("resize + pad + numpy float normalise", PRE_UNTONED),
     ),
     ("inference, fp32", "inference", ORT_TUNED, (ORT_DEFAULT, TORCH_EAGER)),
     ("inference, fused heads", "inference", ORT_FUSED, (ORT_TUNED, ORT_DEFAULT, TORCH_EAGER)),

@@ -288,6 +288,12 @@ def train(
         state = torch.load(ckpt_path, map_location=device, weights_only=False)
         check_compatible(layout, Layout.from_json(state["layout"]))
         net.load_state_dict(state["model"])
+        if (discriminator is not None) != ("discriminator" in state):
+            said = "with" if "discriminator" in state else "without"
+            raise ValueError(
+                f"{ckpt_path} was trained {said} domain_adversarial; --resume continues a run "
+                f"with its own config (init_from starts a new one from its weights)"
+            )
         if discriminator is not None:
             discriminator.load_state_dict(state["discriminator"])
         opt.load_state_dict(state["optimizer"])

@@ -4,7 +4,8 @@ Measures the target (the per-channel grey-level CDF of the letterboxed training 
 then chooses the blend strength on labelled renders the way ``monopair calibrate`` chooses a
 score setting: the largest Car moderate+hard sum of BEV/3D @0.5/0.7 and 2D@0.7 (refinement
 off), ties to the weaker blend. Unlabelled real frames, when given, are only reported (their
-confident cars at each strength); they choose nothing. The result is written into the model's
+confident cars at each strength, and how many of those a drive's next or previous frame sees
+too); they choose nothing. The result is written into the model's
 metadata (``monopair.tone_match``), which ``Detector.infer`` applies (``models.tone``).
 
     monopair adapt-tone models/weights/monopair_lite_int8.onnx --data data/kitti_synth_v2 \
@@ -23,6 +24,7 @@ from tqdm import tqdm
 
 from kitti.dataset import KittiDataset
 from kitti.io import read_calib
+from kitti.iou import box2d_overlap_matrix
 from models.dataset import image_files
 from models.preprocess import image_region, letterbox_affine, warp_image
 from models.runtime import METADATA_PREFIX
@@ -54,15 +56,35 @@ def rendered_sum(detector: Detector, ds: KittiDataset, frames: list[str], desc: 
     return float(sum(sum(report["Car"][st][m]["AP40"][1:]) for st, m in SCORE_CELLS))
 
 
-def confident_cars(detector: Detector, folder: Path, calib: Path) -> float:
-    """Car detections per frame at the model's recommended threshold on unlabelled frames."""
+PERSIST_IOU = 0.5  # a car box seen again in the next or previous frame (0.1 s at 10 Hz)
+
+
+def real_cars(detector: Detector, folder: Path, calib: Path) -> tuple[float, float | None]:
+    """Car detections per frame at the model's recommended threshold on unlabelled frames,
+    and how many of them per frame overlap a Car box of an adjacent frame at 2D IoU >=
+    PERSIST_IOU: cars that persist through a drive (None when no two frames' numbered names
+    are consecutive)."""
     camera = read_calib(calib).camera
     car = detector.classes.index("Car")
-    counts = []
-    for path in image_files(folder):
+    paths = image_files(folder)
+    boxes = []
+    for path in paths:
         result = detector.detect(decode_image(path.read_bytes()), camera)
-        counts.append(int((result.detections.cls == car).sum()))
-    return float(np.mean(counts))
+        boxes.append(result.detections.bbox[result.detections.cls == car])
+    # numbered names (a drive's frames); unnumbered ones are never adjacent
+    numbers = [int(p.stem) if p.stem.isdigit() else -10 * (k + 1) for k, p in enumerate(paths)]
+    persistent, sequenced = 0, False
+    for k, own in enumerate(boxes):
+        seen = np.zeros(len(own), bool)
+        for j in (k - 1, k + 1):
+            if not (0 <= j < len(paths) and abs(numbers[j] - numbers[k]) == 1):
+                continue  # not the drive's next or previous frame
+            sequenced = True
+            if len(own) and len(boxes[j]):
+                seen |= box2d_overlap_matrix(own, boxes[j]).max(axis=1) >= PERSIST_IOU
+        persistent += int(seen.sum())
+    per_frame = sum(len(b) for b in boxes) / len(paths)
+    return per_frame, persistent / len(paths) if sequenced else None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -85,8 +107,13 @@ def main(args: argparse.Namespace) -> int:
         line = f"strength {strength:g}: Car M+H sum {sums[strength]:.2f} on {len(frames)} frames"
         if args.real_frames:
             calib = Path(args.real_calib or Path(args.real_frames) / "calib.txt")
-            cars[strength] = confident_cars(detector, Path(args.real_frames), calib)
-            line += f"; {cars[strength]:.2f} cars per unlabelled real frame (reported only)"
+            found, kept = real_cars(detector, Path(args.real_frames), calib)
+            cars[strength] = {"per_frame": round(found, 3)}
+            line += f"; unlabelled real frames: {found:.2f} cars per frame"
+            if kept is not None:
+                cars[strength]["persistent_per_frame"] = round(kept, 3)
+                line += f", {kept:.2f} seen in an adjacent frame too"
+            line += " (reported only)"
         print(line, flush=True)
     best = max(strengths, key=lambda s: (round(sums[s], 6), -s))  # ties: the weaker blend
     record = {
@@ -96,7 +123,7 @@ def main(args: argparse.Namespace) -> int:
         "car_mh_sums": {f"{s:g}": round(v, 3) for s, v in sums.items()},
     }
     if cars:
-        record["real_cars_per_frame"] = {f"{s:g}": round(v, 3) for s, v in cars.items()}
+        record["real_cars"] = {f"{s:g}": v for s, v in cars.items()}
     entry = ToneMatch(target, best).to_json(**record)
     out = Path(args.out) if args.out else model
     write_metadata(model, out, {f"{METADATA_PREFIX}tone_match": entry})

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # From a training checkpoint to the committed default model, measured (the model card's
-# numbers): export, its tone matching, calibrate the sigmas and decide the refinement default,
-# int8, the int8 file's own refinement default, its depth scale for photographs, accuracy,
-# error budget.
+# numbers): export (with TONE_MATCH=1 its tone matching), calibrate the sigmas and decide the
+# refinement default, int8, the int8 file's own refinement default, its depth scale for
+# photographs, accuracy, error budget.
 #   bash scripts/build_model.sh runs/effnet_lite0/last.pt data/kitti_synth_v2 REAL_DEV_ROOT RAW_DRIVE
 # REAL_DEV_ROOT: labelled real frames reported beside rendered val ("" for none); RAW_DRIVE:
 # unlabelled real frames with calib.txt (../shared/kitti_raw/2011_09_26_drive_0052) for the
@@ -43,14 +43,17 @@ EOF_CHECK
 # The flip test (the image and its mirror in one batch, mirror-invariant maps averaged) is in
 # the graph, so everything below is measured on what the service runs
 .venv/bin/monopair export "$ckpt" "$fp32" --flip-test
-# Every input's colour histogram moved toward the training renders' (monopair adapt-tone):
-# real photographs have 2.5x their grey-level spread. The strength is chosen on the
-# calibration half of rendered val; the raw drive is only reported. First, so the sigma
-# scales, score, int8 activations and depth scale below are all measured with it
-raw_tone=()
-if [ -n "$raw" ]; then raw_tone=(--real-frames "$raw"); fi
-.venv/bin/monopair adapt-tone "$fp32" --data "$data" --choose-split configs/splits/val_calib.txt \
-    "${raw_tone[@]}" --json docs/tone_match.json
+# TONE_MATCH=1: every input's colour histogram moved toward the training renders' (monopair
+# adapt-tone; real photographs have 2.5x their grey-level spread), the strength chosen on the
+# calibration half of rendered val, the raw drive only reported. Measured on the served
+# weights and not adopted (model card, "Tone matching"), so off by default. First, so the
+# sigma scales, score, int8 activations and depth scale below are all measured with it
+if [ "${TONE_MATCH:-0}" = 1 ]; then
+    raw_tone=()
+    if [ -n "$raw" ]; then raw_tone=(--real-frames "$raw"); fi
+    .venv/bin/monopair adapt-tone "$fp32" --data "$data" \
+        --choose-split configs/splits/val_calib.txt "${raw_tone[@]}" --json docs/tone_match.json
+fi
 # Sigma scales are fitted on one half of val and measured on the other (configs/splits):
 # train frames were fitted by the network, and scales fitted there are over-confident on
 # unseen frames (sigma_z: 76% raw coverage on train, 53% on val after a train-fitted scale).

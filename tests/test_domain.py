@@ -3,6 +3,7 @@ the real frames, and a training run that logs, checkpoints and resumes its discr
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -151,6 +152,22 @@ def test_domain_training_resumes_with_its_discriminator(domain_run):
     save_weights_only(root / "run" / "last.pt", root / "weights.pt")
     light = torch.load(root / "weights.pt", map_location="cpu", weights_only=False)
     assert "discriminator" not in light and "optimizer" not in light
+
+
+def test_resume_across_a_domain_adversarial_change_is_a_clear_error(domain_run, tmp_path, capsys):
+    """A checkpoint resumes only under the config it was trained with, domain or not."""
+    from monopair.cli import main
+
+    root, args = domain_run
+    run = tmp_path / "run"
+    shutil.copytree(root / "run", run)
+    config = json.loads((root / "c.json").read_text()) | {"domain_adversarial": 0.0}
+    (tmp_path / "plain.json").write_text(json.dumps(config))
+    plain = [*args[:2], str(tmp_path / "plain.json"), *args[3:-1], str(run)]
+    before = (run / "last.pt").read_bytes()
+    assert main([*plain, "--epochs", "4", "--resume"]) == 2
+    assert "trained with domain_adversarial" in capsys.readouterr().err
+    assert (run / "last.pt").read_bytes() == before  # nothing overwritten
 
 
 def test_domain_training_without_real_frames_is_refused(tmp_path):

@@ -139,3 +139,36 @@ def test_adapt_tone_chooses_a_strength_on_renders_and_writes_it(tmp_path, capsys
     assert written["strength"] == best == OnnxModel(out).info.tone_match.strength
     assert main([*args[:-4], "--strengths", "0,1.5"]) == 2  # out of range: a clear error
     assert "--strengths must lie in [0, 1]" in capsys.readouterr().err
+
+
+def test_real_cars_counts_the_boxes_an_adjacent_frame_sees_too(tmp_path):
+    """Of a drive's frames 0, 1 and 5, a box in 0 and 1 persists; frame 5 has no neighbour,
+    and a box only in 1 does not persist. Unnumbered frames are no drive: None."""
+    import cv2
+
+    from monopair.tone_match import real_cars
+
+    car = [100.0, 100.0, 200.0, 180.0]
+    boxes = {"0000000000": [car], "0000000001": [car, [400, 90, 450, 130]], "0000000005": [car]}
+
+    class Stub:  # a detector whose Car boxes are ``boxes`` by frame
+        classes = ("Car",)
+
+        def __init__(self) -> None:
+            self.names = iter(sorted(boxes))
+
+        def detect(self, image, camera):
+            found = np.array(boxes[next(self.names)], float)
+            detections = type("D", (), {"bbox": found, "cls": np.zeros(len(found), int)})
+            return type("R", (), {"detections": detections})
+
+    for name in boxes:
+        assert cv2.imwrite(str(tmp_path / f"{name}.png"), np.zeros((16, 16, 3), np.uint8))
+    calib = tmp_path / "calib.txt"
+    calib.write_text("P2: " + " ".join(str(v) for row in KITTI_P2 for v in row) + "\n")
+    per_frame, persistent = real_cars(Stub(), tmp_path, calib)  # type: ignore[arg-type]
+    assert per_frame == pytest.approx(4 / 3) and persistent == pytest.approx(2 / 3)
+    for name in boxes:
+        (tmp_path / f"{name}.png").rename(tmp_path / f"f{name}.png")
+    boxes = {f"f{k}": v for k, v in boxes.items()}
+    assert real_cars(Stub(), tmp_path, calib) == (pytest.approx(4 / 3), None)
