@@ -7,6 +7,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -366,22 +367,25 @@ def _shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def _float_list(text: str) -> tuple[float, ...]:
+def _comma_list(text: str, cast: Callable[[str], Any], what: str) -> tuple:
+    """``text``'s comma-separated values as ``cast`` reads them; none or a bad one says
+    ``what`` was expected."""
     try:
-        values = tuple(float(x) for x in text.split(",") if x.strip())
+        values = tuple(cast(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected numbers like 0,0.5,1, got {text!r}") from None
+        values = ()
     if not values:
-        raise argparse.ArgumentTypeError(f"expected numbers like 0,0.5,1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return values
 
 
+def _float_list(text: str) -> tuple[float, ...]:
+    return _comma_list(text, float, "numbers like 0,0.5,1")
+
+
 def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected integers like 1,2,4, got {text!r}") from None
-    if not values or min(values) < 1:
+    values = _comma_list(text, int, "integers like 1,2,4")
+    if min(values) < 1:
         raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
     return values
 
