@@ -76,13 +76,16 @@ ALLOWED_OVERLAP = {
 }
 
 
+def scored(pred: list[KittiObject], threshold: float) -> list[KittiObject]:
+    """The detections scoring >= threshold (a detection without a score is none)."""
+    return [d for d in pred if d.score is not None and d.score >= threshold]
+
+
 def false_positives(gt: list[KittiObject], pred: list[KittiObject], threshold: float) -> int:
     """Detections scoring >= threshold that overlap no label of their class (or a neighbour
     class or DontCare) at 2D IoU >= 0.5."""
     count = 0
-    for det in pred:
-        if det.score < threshold:
-            continue
+    for det in scored(pred, threshold):
         boxes = [g.bbox for g in gt if g.type in ALLOWED_OVERLAP.get(det.type, (det.type,))]
         if not boxes or box2d_overlap_matrix([det.bbox], boxes).max() < 0.5:
             count += 1
@@ -96,7 +99,7 @@ def car_recall(gt: list[KittiObject], pred: list[KittiObject], threshold: float)
     """(labelled cars found, labelled cars): found = a Car detection scoring >= threshold at
     2D IoU >= 0.5, whatever its 3D box."""
     cars = [g.bbox for g in gt if g.type == "Car"]
-    boxes = [d.bbox for d in pred if d.type == "Car" and d.score >= threshold]
+    boxes = [d.bbox for d in scored(pred, threshold) if d.type == "Car"]
     if not cars or not boxes:
         return 0, len(cars)
     return int((box2d_overlap_matrix(cars, boxes).max(axis=1) >= 0.5).sum()), len(cars)

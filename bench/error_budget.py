@@ -376,8 +376,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, v in moved.items()
     }
     refinement = solved.pop("served")  # what is left: the oracle pair heads
-    pairs = pair_table(np.concatenate(paired))
-    print_tables(oracles, depth, refinement, solved, pairs, len(joined["predicted"]))
+    pair_errors = pair_table(np.concatenate(paired))
+    print_tables(oracles, depth, refinement, solved, pair_errors, len(joined["predicted"]))
     if args.json:
         report = {
             "model": args.model.name,  # a file name and its hash: no machine's folders
@@ -393,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
             "depth": depth,
             "refinement": refinement,
             "refinement_label_pairs": solved,
-            "pairs": pairs,
+            "pairs": pair_errors,
             "libraries": library_versions(),
             "cpu": cpu_facts(),
         }

@@ -205,7 +205,7 @@ def naive_preprocess(image_rgb: NDArray[np.uint8], layout: Layout) -> NDArray[np
     canvas[top : top + nh, left : left + nw] = resized
     mean = np.asarray(layout.mean, np.float32)
     std = np.asarray(layout.std, np.float32)
-    x: NDArray[np.float32] = (canvas.astype(np.float32) / np.float32(255.0) - mean) / std
+    x = (canvas.astype(np.float32) / np.float32(255.0) - mean) / std
     return np.ascontiguousarray(x.transpose(2, 0, 1)[None], dtype=np.float32)
 
 

@@ -52,7 +52,7 @@ class RescoringDetector(Detector):
 
     strength = 0.0
 
-    def refine(self, detections, pairs, calib):  # type: ignore[no-untyped-def]
+    def refine(self, detections, pairs, calib):
         detections, summary = super().refine(detections, pairs, calib)
         info = self.model.info
         if self.strength and len(detections):
