@@ -18,10 +18,23 @@ import torch
 from .network import NetworkConfig
 
 
+def lineage(start: str | Path) -> list[Path]:
+    """``start`` and the checkpoints it descends from through ``init_from``, as far as their
+    files are on disk: one basin of the loss, all of them."""
+    chain: list[Path] = []
+    path: Path | None = Path(start).resolve()
+    while path is not None and path.is_file() and path not in chain:
+        chain.append(path)
+        parent = torch.load(path, map_location="cpu", weights_only=False)["data"].get("init_from")
+        path = None if parent is None else Path(parent).resolve()
+    return chain or [Path(start).resolve()]
+
+
 def _check_ingredients(paths: list[Path], states: list[dict]) -> int:
     """Refuse what does not average into a working network; the index of the first fine-tune
     (whose data and training config the average records). An ingredient that another one
-    started from is that start (it may be a fine-tune or an average itself: WiSE-FT again)."""
+    started from is that start (it may be a fine-tune or an average itself: WiSE-FT again);
+    the start's own ancestors (``lineage``) may join too."""
     starts = {
         Path(s["data"]["init_from"]).resolve()
         for s in states
@@ -36,17 +49,18 @@ def _check_ingredients(paths: list[Path], states: list[dict]) -> int:
         raise ValueError(f"{paths[0]}: no init_from; average fine-tunes of one checkpoint")
     first, name = states[tuned[0]], paths[tuned[0]]
     start = first["data"]["init_from"]
+    ancestors = lineage(start)
     for path, state in zip(paths, states, strict=True):
         if state["layout_hash"] != first["layout_hash"]:
             raise ValueError(f"{path}: layout {state['layout_hash']} differs from {name}'s")
         if NetworkConfig.from_dict(state["network"]) != NetworkConfig.from_dict(first["network"]):
             raise ValueError(f"{path}: network {state['network']} differs from {name}'s")
         own = state["data"].get("init_from")
-        if own != start and path.resolve() != Path(start).resolve():
+        if own != start and path.resolve() not in ancestors:
             raise ValueError(
                 f"{path}: started from {own}, {name} from {start}: "
-                "only fine-tunes of one checkpoint (and that checkpoint) average into a "
-                "working network"
+                "only fine-tunes of one checkpoint (and that checkpoint, and those it "
+                "descends from) average into a working network"
             )
         focal, theirs = first["data"]["training_focal"], state["data"]["training_focal"]
         if abs(theirs - focal) > 1e-6 * focal:

@@ -301,6 +301,13 @@ def test_an_average_averages_again_with_its_own_fine_tune(smoke_run, tmp_path):
     torch.save(base | {"data": base["data"] | {"init_from": str(root)}}, sibling)
     with pytest.raises(ValueError, match="only fine-tunes of one checkpoint"):
         average_checkpoints([sibling, fine_tune], tmp_path / "bad.pt")
+    # the start's own start is in the basin too: a root (base + 4) may join the average
+    rooted = {k: v + 4.0 if v.is_floating_point() else v for k, v in base["model"].items()}
+    torch.save(base | {"model": rooted, "data": base["data"] | {"init_from": None}}, root)
+    grand = _shifted_average(
+        average_checkpoints([root, fine_tune], tmp_path / "grand.pt"), base, 1.0
+    )
+    assert grand["data"]["init_from"] == str(start)
 
 
 def test_flip_tested_export_says_so_and_is_mirror_symmetric(smoke_run, tmp_path):
