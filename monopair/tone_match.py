@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from models.dataset import image_files
 from models.preprocess import image_region, letterbox_affine, warp_image
 from models.runtime import METADATA_PREFIX
 from models.tone import ToneMatch, channel_cdfs
+from models.types import Calibration
 
 from .calibrate import SCORE_CELLS, Frames, evaluate_val, write_metadata
 from .images import decode_image
@@ -59,32 +61,47 @@ def rendered_sum(detector: Detector, ds: KittiDataset, frames: list[str], desc: 
 PERSIST_IOU = 0.5  # a car box seen again in the next or previous frame (0.1 s at 10 Hz)
 
 
-def real_cars(detector: Detector, folder: Path, calib: Path) -> tuple[float, float | None]:
+@dataclass(frozen=True)
+class Drive:
+    """Unlabelled real frames, decoded once: their images, the numbers their names give (a
+    drive's frame order; unnumbered names are never adjacent) and their camera."""
+
+    images: list[NDArray[np.uint8]]
+    numbers: list[int]
+    camera: Calibration
+
+
+def read_drive(folder: Path, calib: Path) -> Drive:
+    """The frames of ``folder`` and the camera of its KITTI ``calib`` file."""
+    paths = image_files(folder)
+    numbers = [int(p.stem) if p.stem.isdigit() else -10 * (k + 1) for k, p in enumerate(paths)]
+    images = [decode_image(p.read_bytes()) for p in paths]
+    return Drive(images, numbers, read_calib(calib).camera)
+
+
+def real_cars(detector: Detector, drive: Drive) -> tuple[float, float | None]:
     """Car detections per frame at the model's recommended threshold on unlabelled frames,
     and how many of them per frame overlap a Car box of an adjacent frame at 2D IoU >=
     PERSIST_IOU: cars that persist through a drive (None when no two frames' numbered names
     are consecutive)."""
-    camera = read_calib(calib).camera
     car = detector.classes.index("Car")
-    paths = image_files(folder)
     boxes = []
-    for path in paths:
-        result = detector.detect(decode_image(path.read_bytes()), camera)
+    for image in drive.images:
+        result = detector.detect(image, drive.camera)
         boxes.append(result.detections.bbox[result.detections.cls == car])
-    # numbered names (a drive's frames); unnumbered ones are never adjacent
-    numbers = [int(p.stem) if p.stem.isdigit() else -10 * (k + 1) for k, p in enumerate(paths)]
+    numbers = drive.numbers
     persistent, sequenced = 0, False
     for k, own in enumerate(boxes):
         seen = np.zeros(len(own), bool)
         for j in (k - 1, k + 1):
-            if not (0 <= j < len(paths) and abs(numbers[j] - numbers[k]) == 1):
+            if not (0 <= j < len(boxes) and abs(numbers[j] - numbers[k]) == 1):
                 continue  # not the drive's next or previous frame
             sequenced = True
             if len(own) and len(boxes[j]):
                 seen |= box2d_overlap_matrix(own, boxes[j]).max(axis=1) >= PERSIST_IOU
         persistent += int(seen.sum())
-    per_frame = sum(len(b) for b in boxes) / len(paths)
-    return per_frame, persistent / len(paths) if sequenced else None
+    per_frame = sum(len(b) for b in boxes) / len(boxes)
+    return per_frame, persistent / len(boxes) if sequenced else None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -100,14 +117,17 @@ def main(args: argparse.Namespace) -> int:
     target_frames = ds.frames(args.target_split)[:: args.target_every]
     target = target_cdf([ds.image_path(f) for f in target_frames], size)
     frames = ds.frames(args.choose_split)[: args.limit]
+    drive = None
+    if args.real_frames:  # decoded once, read at every strength
+        calib = Path(args.real_calib or Path(args.real_frames) / "calib.txt")
+        drive = read_drive(Path(args.real_frames), calib)
     sums, cars = {}, {}
     for strength in strengths:
         detector.model.info.tone_match = ToneMatch(target, strength)
         sums[strength] = rendered_sum(detector, ds, frames, f"strength {strength:g}")
         line = f"strength {strength:g}: Car M+H sum {sums[strength]:.2f} on {len(frames)} frames"
-        if args.real_frames:
-            calib = Path(args.real_calib or Path(args.real_frames) / "calib.txt")
-            found, kept = real_cars(detector, Path(args.real_frames), calib)
+        if drive is not None:
+            found, kept = real_cars(detector, drive)
             cars[strength] = {"per_frame": round(found, 3)}
             line += f"; unlabelled real frames: {found:.2f} cars per frame"
             if kept is not None:

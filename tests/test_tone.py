@@ -146,7 +146,7 @@ def test_real_cars_counts_the_boxes_an_adjacent_frame_sees_too(tmp_path):
     and a box only in 1 does not persist. Unnumbered frames are no drive: None."""
     import cv2
 
-    from monopair.tone_match import real_cars
+    from monopair.tone_match import read_drive, real_cars
 
     car = [100.0, 100.0, 200.0, 180.0]
     boxes = {"0000000000": [car], "0000000001": [car, [400, 90, 450, 130]], "0000000005": [car]}
@@ -166,9 +166,9 @@ def test_real_cars_counts_the_boxes_an_adjacent_frame_sees_too(tmp_path):
         assert cv2.imwrite(str(tmp_path / f"{name}.png"), np.zeros((16, 16, 3), np.uint8))
     calib = tmp_path / "calib.txt"
     calib.write_text("P2: " + " ".join(str(v) for row in KITTI_P2 for v in row) + "\n")
-    per_frame, persistent = real_cars(Stub(), tmp_path, calib)  # type: ignore[arg-type]
+    per_frame, persistent = real_cars(Stub(), read_drive(tmp_path, calib))  # type: ignore[arg-type]
     assert per_frame == pytest.approx(4 / 3) and persistent == pytest.approx(2 / 3)
     for name in boxes:
         (tmp_path / f"{name}.png").rename(tmp_path / f"f{name}.png")
     boxes = {f"f{k}": v for k, v in boxes.items()}
-    assert real_cars(Stub(), tmp_path, calib) == (pytest.approx(4 / 3), None)
+    assert real_cars(Stub(), read_drive(tmp_path, calib)) == (pytest.approx(4 / 3), None)
