@@ -18,14 +18,17 @@ import torch
 from .network import NetworkConfig
 
 
-def lineage(start: str | Path) -> list[Path]:
+def lineage(start: str | Path, loaded: dict[Path, dict] | None = None) -> list[Path]:
     """``start`` and the checkpoints it descends from through ``init_from``, as far as their
-    files are on disk: one basin of the loss, all of them."""
+    files are on disk: one basin of the loss, all of them. ``loaded``: states already read,
+    by resolved path, not read again."""
+    loaded = loaded or {}
     chain: list[Path] = []
     path: Path | None = Path(start).resolve()
     while path is not None and path.is_file() and path not in chain:
         chain.append(path)
-        parent = torch.load(path, map_location="cpu", weights_only=False)["data"].get("init_from")
+        state = loaded.get(path) or torch.load(path, map_location="cpu", weights_only=False)
+        parent = state["data"].get("init_from")
         path = None if parent is None else Path(parent).resolve()
     return chain or [Path(start).resolve()]
 
@@ -49,7 +52,7 @@ def _check_ingredients(paths: list[Path], states: list[dict]) -> int:
         raise ValueError(f"{paths[0]}: no init_from; average fine-tunes of one checkpoint")
     first, name = states[tuned[0]], paths[tuned[0]]
     start = first["data"]["init_from"]
-    ancestors = lineage(start)
+    ancestors = lineage(start, {p.resolve(): s for p, s in zip(paths, states, strict=True)})
     for path, state in zip(paths, states, strict=True):
         if state["layout_hash"] != first["layout_hash"]:
             raise ValueError(f"{path}: layout {state['layout_hash']} differs from {name}'s")
